@@ -1,0 +1,98 @@
+"""The DQN learner: acting, one TD update, target sync, and its state. No I/O, no paths."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+from dqn_core.replay import Batch
+
+
+@dataclass(frozen=True)
+class UpdateStats:
+    """Detached device tensors, so the hot path never waits on a device sync."""
+
+    loss: torch.Tensor
+    mean_q: torch.Tensor
+
+
+class DQNAgent:
+    """Q-learning with a target network, Huber loss, Adam and gradient-norm clipping."""
+
+    def __init__(
+        self,
+        online: nn.Module,
+        target: nn.Module,
+        num_actions: int,
+        learning_rate: float,
+        gamma: float,
+        max_grad_norm: float,
+        adam_eps: float,
+        device: torch.device,
+    ) -> None:
+        self.device = device
+        self.online = online.to(device)
+        self.target = target.to(device)
+        self.target.load_state_dict(self.online.state_dict())
+        self.target.requires_grad_(False)
+        self.num_actions = num_actions
+        self.gamma = gamma
+        self.max_grad_norm = max_grad_norm
+        self.optimizer = torch.optim.Adam(self.online.parameters(), lr=learning_rate, eps=adam_eps, foreach=True
+        )
+
+    def act(self, obs: np.ndarray, epsilon: float, rng: np.random.Generator) -> int:
+        """Epsilon-greedy. Both random draws are made every call so the RNG stream, and so a
+        resumed run, does not depend on which branch was taken."""
+        explore = rng.random() < epsilon
+        random_action = int(rng.integers(self.num_actions))
+        if explore:
+            return random_action
+        return int(self.greedy(obs[None])[0])
+
+    @torch.inference_mode()
+    def q_values(self, obs: np.ndarray) -> torch.Tensor:
+        """Q-values for a batch of observations (B, ...)."""
+        return self.online(torch.as_tensor(obs, device=self.device))
+
+    def greedy(self, obs: np.ndarray) -> np.ndarray:
+        return self.q_values(obs).argmax(dim=1).cpu().numpy()
+
+    def update(self, batch: Batch) -> UpdateStats:
+        """One gradient step on the TD error of ``batch``."""
+        dev = self.device
+        obs = torch.as_tensor(batch.obs, device=dev)
+        next_obs = torch.as_tensor(batch.next_obs, device=dev)
+        actions = torch.as_tensor(batch.actions, device=dev)
+        rewards = torch.as_tensor(batch.rewards, device=dev)
+        not_done = 1.0 - torch.as_tensor(batch.terminated, device=dev, dtype=torch.float32)
+        with torch.no_grad():
+            target = rewards + self.gamma * not_done * self.target(next_obs).max(dim=1).values
+        q_all = self.online(obs)
+        q = q_all.gather(1, actions[:, None]).squeeze(1)
+        loss = F.smooth_l1_loss(q, target)
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        nn.utils.clip_grad_norm_(self.online.parameters(), self.max_grad_norm)
+        self.optimizer.step()
+        return UpdateStats(loss=loss.detach(), mean_q=q.detach().mean())
+
+    def sync_target(self) -> None:
+        self.target.load_state_dict(self.online.state_dict())
+
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "online": self.online.state_dict(),
+            "target": self.target.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.online.load_state_dict(state["online"])
+        self.target.load_state_dict(state["target"])
+        self.optimizer.load_state_dict(state["optimizer"])

@@ -1,0 +1,235 @@
+"""Checkpoints that a crash can never leave half-written.
+
+A checkpoint is a folder written under a temporary name (``.tmp-...``, which no reader takes),
+each file fsynced, committed by ``manifest.json`` (sha256 and size of every file) written last,
+then renamed to ``step-<10 digits>``. Readers take the newest folder whose manifest verifies.
+Everything loads without pickle: torch files hold plain state dicts (``weights_only=True``),
+arrays are .npy (``allow_pickle=False``), the rest is JSON.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import logging
+import os
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+log = logging.getLogger(__name__)
+
+MANIFEST = "manifest.json"
+FORMAT_VERSION = 1
+_TMP_PREFIX = ".tmp-"
+
+
+class CheckpointError(Exception):
+    """A checkpoint that is missing files or fails verification."""
+
+
+@dataclass(frozen=True)
+class Checkpoint:
+    path: Path
+    step: int
+    has_replay: bool
+    manifest: dict[str, Any]
+
+
+class _HashingFile:
+    """Write-through file wrapper that hashes what passes, so no file is read back to hash it."""
+
+    def __init__(self, f: io.BufferedWriter) -> None:
+        self._f = f
+        self.sha = hashlib.sha256()
+        self.nbytes = 0
+
+    def write(self, data: bytes | memoryview) -> int:
+        self.sha.update(data)
+        self.nbytes += len(data)
+        return self._f.write(data)
+
+    def flush(self) -> None:
+        self._f.flush()
+
+
+def _fsync_dir(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _write_file(path: Path, payload: bytes | np.ndarray) -> dict[str, Any]:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "wb") as raw:
+        f = _HashingFile(raw)
+        if isinstance(payload, np.ndarray):
+            np.lib.format.write_array(f, np.ascontiguousarray(payload), allow_pickle=False)
+        else:
+            f.write(payload)
+        raw.flush()
+        os.fsync(raw.fileno())
+    return {"sha256": f.sha.hexdigest(), "bytes": f.nbytes}
+
+
+def _torch_bytes(obj: Any) -> bytes:
+    buf = io.BytesIO()
+    torch.save(obj, buf)
+    return buf.getvalue()
+
+
+def _write_manifest(folder: Path, manifest: dict[str, Any]) -> None:
+    """Write (or replace) a manifest atomically: temp file, fsync, rename, fsync the folder."""
+    tmp = folder / f"{_TMP_PREFIX}{MANIFEST}"
+    _write_file(tmp, json.dumps(manifest, indent=1, sort_keys=True).encode())
+    os.replace(tmp, folder / MANIFEST)
+    _fsync_dir(folder)
+
+
+def write_checkpoint(
+    final_dir: Path,
+    step: int,
+    torch_files: dict[str, Any],
+    arrays: dict[str, np.ndarray],
+    state: dict[str, Any],
+) -> Checkpoint:
+    """Write one checkpoint folder atomically and return it.
+
+    ``torch_files``: name -> state dict (saved as ``<name>.pt``); ``arrays``: relative path ->
+    array (saved as ``<path>.npy``); ``state``: JSON-safe values (``state.json``).
+    """
+    parent = final_dir.parent
+    parent.mkdir(parents=True, exist_ok=True)
+    tmp = parent / f"{_TMP_PREFIX}{final_dir.name}-{os.getpid()}"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir()
+    try:
+        files: dict[str, Any] = {}
+        for name, obj in torch_files.items():
+            files[f"{name}.pt"] = _write_file(tmp / f"{name}.pt", _torch_bytes(obj))
+        for rel, arr in arrays.items():
+            files[f"{rel}.npy"] = _write_file(tmp / f"{rel}.npy", arr)
+        files["state.json"] = _write_file(tmp / "state.json", json.dumps(state).encode())
+        has_replay = any(k.startswith("replay/") for k in files)
+        manifest = {"format": FORMAT_VERSION, "step": step, "has_replay": has_replay, "files": files}
+        for sub in {p.parent for p in tmp.rglob("*") if p.is_file()}:
+            _fsync_dir(sub)
+        _write_manifest(tmp, manifest)
+        if final_dir.exists():  # an unverifiable leftover of an earlier attempt at this step
+            shutil.rmtree(final_dir)
+        os.rename(tmp, final_dir)
+        _fsync_dir(parent)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return Checkpoint(final_dir, step, has_replay, manifest)
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while chunk := f.read(1 << 22):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def read_manifest(folder: Path) -> dict[str, Any]:
+    try:
+        manifest = json.loads((folder / MANIFEST).read_text())
+    except FileNotFoundError as e:
+        raise CheckpointError(f"{folder}: no manifest (never committed)") from e
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise CheckpointError(f"{folder}: unreadable manifest ({e})") from e
+    if manifest.get("format") != FORMAT_VERSION:
+        raise CheckpointError(f"{folder}: manifest format {manifest.get('format')!r} unknown")
+    return manifest
+
+
+def verify(folder: Path, deep: bool = True) -> Checkpoint:
+    """Check every file the manifest lists (size, and sha256 when ``deep``)."""
+    manifest = read_manifest(folder)
+    for rel, meta in manifest["files"].items():
+        path = folder / rel
+        if not path.is_file():
+            raise CheckpointError(f"{folder}: {rel} is missing")
+        if path.stat().st_size != meta["bytes"]:
+            raise CheckpointError(f"{folder}: {rel} has {path.stat().st_size} bytes, manifest says {meta['bytes']}")
+        if deep and _sha256(path) != meta["sha256"]:
+            raise CheckpointError(f"{folder}: {rel} fails its sha256 check")
+    return Checkpoint(folder, int(manifest["step"]), bool(manifest["has_replay"]), manifest)
+
+
+def committed_dirs(checkpoints_dir: Path) -> list[Path]:
+    """``step-*`` folders, newest first (committed or not; verify before use)."""
+    if not checkpoints_dir.is_dir():
+        return []
+    dirs = [p for p in checkpoints_dir.iterdir() if p.is_dir() and p.name.startswith("step-")]
+    return sorted(dirs, key=lambda p: p.name, reverse=True)
+
+
+def latest_verified(checkpoints_dir: Path, need_replay: bool) -> Checkpoint | None:
+    """The newest checkpoint that verifies (and holds a replay when ``need_replay``); each one
+    skipped on the way is reported, never silently used."""
+    for folder in committed_dirs(checkpoints_dir):
+        try:
+            ckpt = verify(folder)
+        except CheckpointError as e:
+            log.warning("skipping checkpoint: %s", e)
+            continue
+        if need_replay and not ckpt.has_replay:
+            continue
+        return ckpt
+    return None
+
+
+def load_torch(ckpt: Checkpoint, name: str, device: torch.device | str = "cpu") -> Any:
+    return torch.load(ckpt.path / f"{name}.pt", map_location=device, weights_only=True)
+
+
+def load_array(ckpt: Checkpoint, rel: str) -> np.ndarray:
+    return np.load(ckpt.path / f"{rel}.npy", allow_pickle=False)
+
+
+def load_state(ckpt: Checkpoint) -> dict[str, Any]:
+    return json.loads((ckpt.path / "state.json").read_text())
+
+
+def prune_replays(checkpoints_dir: Path, keep_last: int) -> None:
+    """Drop the replay from all but the newest ``keep_last`` checkpoints that hold one. The
+    manifest is rewritten first, so a crash in between leaves extra files, never a manifest
+    that lists missing ones."""
+    kept = 0
+    for folder in committed_dirs(checkpoints_dir):
+        try:
+            manifest = read_manifest(folder)
+        except CheckpointError:
+            continue
+        if not manifest["has_replay"]:
+            continue
+        if kept < keep_last:
+            kept += 1
+            continue
+        manifest["files"] = {k: v for k, v in manifest["files"].items() if not k.startswith("replay/")}
+        manifest["has_replay"] = False
+        _write_manifest(folder, manifest)
+        shutil.rmtree(folder / "replay", ignore_errors=True)
+
+
+def clean_temporaries(checkpoints_dir: Path) -> None:
+    """Remove leftovers of checkpoint writes that never committed."""
+    if not checkpoints_dir.is_dir():
+        return
+    for p in checkpoints_dir.iterdir():
+        if p.name.startswith(_TMP_PREFIX):
+            log.info("removing uncommitted leftover %s", p)
+            shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink(missing_ok=True)
+        elif p.is_dir():
+            (p / f"{_TMP_PREFIX}{MANIFEST}").unlink(missing_ok=True)

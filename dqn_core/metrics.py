@@ -1,0 +1,58 @@
+"""Training metrics: TensorBoard event files (what CleanRL and SB3 users open) and a
+machine-readable JSONL copy. Both are cut back to the resumed step on resume, so a requeued
+run's curves show each step once."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    """Replace ``path`` by rename from a temporary sibling: readers see old or new, never half."""
+    tmp = path.with_name(f".tmp-{path.name}-{os.getpid()}")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+class MetricsLog:
+    """Appends ``{"kind": ..., "step": ..., ...}`` lines and mirrors scalars to TensorBoard."""
+
+    def __init__(self, jsonl: Path, tensorboard_dir: Path, resume_step: int) -> None:
+        jsonl.parent.mkdir(parents=True, exist_ok=True)
+        if jsonl.exists() and resume_step >= 0:
+            kept = [ln for ln in jsonl.read_text().splitlines() if _step_of(ln) <= resume_step]
+            atomic_write_text(jsonl, "".join(ln + "\n" for ln in kept))
+        self._file = open(jsonl, "a", buffering=1)  # noqa: SIM115  (closed in close())
+        self._tb: Any = None
+        try:
+            from torch.utils.tensorboard import SummaryWriter
+
+            self._tb = SummaryWriter(str(tensorboard_dir), purge_step=resume_step or None)
+        except ImportError:  # tensorboard is optional at run time; the JSONL copy always exists
+            self._tb = None
+
+    def write(self, kind: str, step: int, **values: float | int) -> None:
+        self._file.write(json.dumps({"kind": kind, "step": step, **values}) + "\n")
+        if self._tb is not None:
+            for key, value in values.items():
+                self._tb.add_scalar(f"{kind}/{key}", value, step)
+
+    def flush(self) -> None:
+        self._file.flush()
+        if self._tb is not None:
+            self._tb.flush()
+
+    def close(self) -> None:
+        self._file.close()
+        if self._tb is not None:
+            self._tb.close()
+
+
+def _step_of(line: str) -> int:
+    try:
+        return int(json.loads(line)["step"])
+    except (ValueError, KeyError, TypeError):
+        return 1 << 62  # a torn last line from a kill: drop it

@@ -1,0 +1,54 @@
+"""The paper's two Q-networks. Both take the replay's raw dtype and scale inside, so the
+replay and the acting path never hold float copies of observations."""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+
+class NatureCNN(nn.Module):
+    """Mnih et al. (2015) / the paper: 3 convs, dense 512, one output per action."""
+
+    def __init__(self, in_channels: int, num_actions: int) -> None:
+        super().__init__()
+        self.body = nn.Sequential(
+            nn.Conv2d(in_channels, 32, 8, stride=4),
+            nn.ReLU(),
+            nn.Conv2d(32, 64, 4, stride=2),
+            nn.ReLU(),
+            nn.Conv2d(64, 64, 3, stride=1),
+            nn.ReLU(),
+            nn.Flatten(),
+            nn.Linear(64 * 7 * 7, 512),
+            nn.ReLU(),
+            nn.Linear(512, num_actions),
+        )
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.body(obs.float() / 255.0)
+
+
+class Mlp(nn.Module):
+    """ReLU MLP. With ``unpack_bits`` a (B, n) uint8 input becomes (B, 8n) bits first: the
+    paper's RAM agent sees the 128 RAM bytes as 1024 bits."""
+
+    def __init__(
+        self, in_features: int, hidden_sizes: tuple[int, ...], num_actions: int, unpack_bits: bool
+    ) -> None:
+        super().__init__()
+        self.unpack_bits = unpack_bits
+        width = in_features * 8 if unpack_bits else in_features
+        layers: list[nn.Module] = []
+        for size in hidden_sizes:
+            layers += [nn.Linear(width, size), nn.ReLU()]
+            width = size
+        layers.append(nn.Linear(width, num_actions))
+        self.body = nn.Sequential(*layers)
+        self.register_buffer("_shifts", torch.arange(7, -1, -1, dtype=torch.uint8), persistent=False)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        if self.unpack_bits:
+            bits = (obs.unsqueeze(-1) >> self._shifts) & 1
+            obs = bits.flatten(1)
+        return self.body(obs.float())

@@ -1,0 +1,167 @@
+"""Replay memory of single frames in a circular store; stacks are built when sampled.
+
+Slot ``i`` holds the newest frame of the observation an action was taken in, with that action,
+its reward and flags. The next observation's newest frame is slot ``i + 1``; a game's last slot
+(``last``) holds only its final frame, so truncated transitions can still bootstrap. A stack
+for slot ``i`` is frames ``i-S+1 .. i`` with every frame from before the newest ``first`` slot
+zeroed, so no frame of an earlier game leaks in. ``terminated`` (a lost life or the game's end)
+and ``truncated`` are kept apart.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+_FIELDS = ("frames", "actions", "rewards", "terminated", "truncated", "first", "last")
+
+
+@dataclass(frozen=True)
+class Batch:
+    """A sampled batch, in numpy; the agent moves it to its device."""
+
+    obs: np.ndarray
+    actions: np.ndarray
+    rewards: np.ndarray
+    next_obs: np.ndarray
+    terminated: np.ndarray
+
+
+class ReplayBuffer:
+    """Circular store of ``capacity`` slots; ``stack`` frames per observation (1 = no stacking)."""
+
+    def __init__(
+        self, capacity: int, frame_shape: tuple[int, ...], stack: int, dtype: np.dtype
+    ) -> None:
+        if capacity <= stack:
+            raise ValueError(f"capacity must exceed the stack size {stack}, got {capacity}")
+        self.capacity = capacity
+        self.stack = stack
+        self.frames = np.zeros((capacity, *frame_shape), dtype=dtype)
+        self.actions = np.zeros(capacity, dtype=np.uint8)
+        self.rewards = np.zeros(capacity, dtype=np.float32)
+        self.terminated = np.zeros(capacity, dtype=bool)
+        self.truncated = np.zeros(capacity, dtype=bool)
+        self.first = np.zeros(capacity, dtype=bool)
+        self.last = np.zeros(capacity, dtype=bool)
+        self.cursor = 0  # the slot written next
+        self.size = 0  # slots written, at most capacity
+
+    @property
+    def nbytes(self) -> int:
+        return sum(getattr(self, f).nbytes for f in _FIELDS)
+
+    def add(
+        self,
+        frame: np.ndarray,
+        action: int,
+        reward: float,
+        terminated: bool,
+        truncated: bool,
+        first: bool,
+    ) -> None:
+        """Store one transition: ``frame`` is the newest frame of the observation acted in."""
+        self._write(frame, action, reward, terminated, truncated, first, last=False)
+
+    def add_last(self, frame: np.ndarray) -> None:
+        """Store the final frame of a game (a slot with no transition of its own)."""
+        self._write(frame, 0, 0.0, False, False, False, last=True)
+
+    def _write(self, frame, action, reward, terminated, truncated, first, last) -> None:  # noqa: ANN001
+        i = self.cursor
+        self.frames[i] = frame
+        self.actions[i] = action
+        self.rewards[i] = reward
+        self.terminated[i] = terminated
+        self.truncated[i] = truncated
+        self.first[i] = first
+        self.last[i] = last
+        self.cursor = (i + 1) % self.capacity
+        self.size = min(self.size + 1, self.capacity)
+
+    # -- sampling ----------------------------------------------------------------------------
+    def valid_mask(self, idx: np.ndarray) -> np.ndarray:
+        """Which slots may start a transition: written, not a game's last frame, the next slot
+        written, and (once the store has wrapped) a history not overwritten by newer frames."""
+        newest = (self.cursor - 1) % self.capacity
+        ok = (idx < self.size) & ~self.last[idx] & (idx != newest)
+        if self.size == self.capacity:
+            ok &= (idx - self.cursor) % self.capacity >= self.stack - 1
+        return ok
+
+    def sample_indices(self, batch_size: int, rng: np.random.Generator) -> np.ndarray:
+        """Uniform over valid slots: draw with headroom, keep the valid ones (no Python loop over
+        the batch; a redraw happens only when fewer than ``batch_size`` were valid)."""
+        chosen = np.empty(0, dtype=np.int64)
+        while chosen.size < batch_size:
+            draw = rng.integers(0, self.size, size=2 * batch_size)
+            chosen = np.concatenate([chosen, draw[self.valid_mask(draw)]])
+        return chosen[:batch_size]
+
+    def stacked(self, idx: np.ndarray) -> np.ndarray:
+        """Observations ending at slots ``idx``: shape (B, stack, *frame) or (B, *frame)."""
+        if self.stack == 1:
+            return self.frames[idx]
+        offsets = np.arange(-self.stack + 1, 1)
+        slots = (idx[:, None] + offsets[None, :]) % self.capacity  # (B, S)
+        obs = self.frames[slots]  # (B, S, *frame)
+        first = self.first[slots]
+        # frame k is from an earlier game when some slot after it (k+1 .. S-1) starts a game
+        later_first = np.flip(np.logical_or.accumulate(np.flip(first[:, 1:], 1), 1), 1)
+        obs[:, :-1][later_first] = 0
+        return obs
+
+    def sample(self, batch_size: int, rng: np.random.Generator) -> Batch:
+        return self.batch_at(self.sample_indices(batch_size, rng))
+
+    def batch_at(self, idx: np.ndarray) -> Batch:
+        """The transitions starting at slots ``idx`` (all must be valid)."""
+        nxt = (idx + 1) % self.capacity
+        return Batch(
+            obs=self.stacked(idx),
+            actions=self.actions[idx].astype(np.int64),
+            rewards=self.rewards[idx],
+            next_obs=self.stacked(nxt),
+            terminated=self.terminated[idx],
+        )
+
+    # -- state and invariants ---------------------------------------------------------------
+    def state_dict(self) -> dict[str, np.ndarray]:
+        """Arrays only, so a checkpoint stores them as plain .npy files."""
+        state = {f: getattr(self, f) for f in _FIELDS}
+        state["position"] = np.array([self.cursor, self.size], dtype=np.int64)
+        return state
+
+    def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
+        for f in _FIELDS:
+            src = state[f]
+            dst = getattr(self, f)
+            if src.shape != dst.shape or src.dtype != dst.dtype:
+                raise ValueError(f"replay field {f}: {src.shape}/{src.dtype} != {dst.shape}/{dst.dtype}")
+            dst[:] = src
+        self.cursor, self.size = (int(x) for x in state["position"])
+        self.check_valid()
+
+    def check_valid(self) -> None:
+        """Raise AssertionError when the store breaks one of its invariants."""
+        assert 0 <= self.size <= self.capacity, "size out of range"
+        assert 0 <= self.cursor < self.capacity, "cursor out of range"
+        if self.size < self.capacity:
+            assert self.cursor == self.size, "cursor and size disagree before wrapping"
+            written = np.arange(self.size)
+            assert not self.first[self.size :].any() and not self.last[self.size :].any()
+            if self.size:
+                assert self.first[0], "the first slot written must start a game"
+        else:
+            written = np.arange(self.capacity)
+        # a game's last slot carries no transition and is followed by a game start
+        assert not (self.last & (self.terminated | self.truncated | self.first)).any()
+        nxt = (written + 1) % self.capacity
+        after_last = written[self.last[written] & (nxt != self.cursor)]
+        assert self.first[(after_last + 1) % self.capacity].all(), "a game starts after a last"
+        # a game start follows a last slot (unless it is the oldest written slot)
+        starts = written[self.first[written]]
+        prev = (starts - 1) % self.capacity
+        oldest = 0 if self.size < self.capacity else self.cursor
+        assert self.last[prev[starts != oldest]].all(), "a game start not preceded by a last"

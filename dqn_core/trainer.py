@@ -1,0 +1,325 @@
+"""``train(spec, run)``: build the pieces, resume from the newest checkpoint, run the loop.
+
+One training step reads top to bottom in :func:`train`: act, step the env, store, update,
+sync, log, checkpoint. The trainer alone owns the run folder's checkpoints and metrics.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import sys
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import numpy as np
+import torch
+
+from dqn_core import checkpoint as ckpt_io
+from dqn_core.agent import DQNAgent
+from dqn_core.envs import BreakoutEnv, CartPoleEnv, make_env
+from dqn_core.metrics import MetricsLog, atomic_write_text
+from dqn_core.networks import Mlp, NatureCNN
+from dqn_core.replay import ReplayBuffer
+from dqn_core.run_folder import RunFolder
+from dqn_core.schedules import epsilon_at, is_checkpoint_step
+from jobs.spec import ExperimentSpec
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class TrainOutcome:
+    status: Literal["finished", "already_finished", "stopped"]
+    step: int
+
+
+@dataclass
+class Counters:
+    """Everything countable about a run; saved in every checkpoint."""
+
+    step: int = 0
+    updates: int = 0
+    lives_lost: int = 0  # training episodes
+    games: int = 0
+    train_wall_s: float = 0.0
+    life_return: float = 0.0
+    game_return: float = 0.0
+    game_steps: int = 0
+    game_start: bool = True
+
+
+@dataclass
+class Pieces:
+    env: BreakoutEnv | CartPoleEnv
+    agent: DQNAgent
+    replay: ReplayBuffer
+    rng: np.random.Generator
+
+
+def pick_device(choice: str) -> torch.device:
+    if choice == "cuda" or (choice == "auto" and torch.cuda.is_available()):
+        return torch.device("cuda")
+    return torch.device("cpu")
+
+
+def configure_torch(spec: ExperimentSpec) -> None:
+    """Seed torch and choose deterministic kernels before any network exists."""
+    if spec.agent.torch_threads:
+        torch.set_num_threads(spec.agent.torch_threads)
+    if spec.agent.deterministic:
+        os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
+        torch.use_deterministic_algorithms(True)
+    torch.manual_seed(spec.seed)
+
+
+def build_network(spec: ExperimentSpec, num_actions: int, obs_shape: tuple[int, ...]) -> torch.nn.Module:
+    """The paper's network for the observation kind."""
+    if spec.env.observation == "image":
+        return NatureCNN(obs_shape[0], num_actions)
+    return Mlp(obs_shape[0], spec.agent.mlp_hidden_sizes, num_actions, unpack_bits=spec.env.observation == "ram")
+
+
+def build(spec: ExperimentSpec, device: torch.device) -> Pieces:
+    """The composition root: env, networks, agent, replay and the run's RNG."""
+    e = spec.env
+    env = make_env(e.observation, spec.seed, e.noop_max, e.frame_skip, e.frame_stack, e.max_episode_steps)
+    online = build_network(spec, env.num_actions, env.obs_shape)
+    target = build_network(spec, env.num_actions, env.obs_shape)
+    a = spec.agent
+    agent = DQNAgent(
+        online, target, env.num_actions, a.learning_rate, a.gamma, a.max_grad_norm, a.adam_eps, device
+    )
+    stack = env.obs_shape[0] if e.observation == "image" else 1
+    frame_shape = env.obs_shape[1:] if e.observation == "image" else env.obs_shape
+    replay = ReplayBuffer(spec.replay.capacity, frame_shape, stack, env.obs_dtype)
+    rng = np.random.default_rng([spec.seed, 0xD9])
+    return Pieces(env, agent, replay, rng)
+
+
+def train(
+    spec: ExperimentSpec,
+    run: RunFolder,
+    should_stop: Callable[[], bool] = lambda: False,
+    progress_bar: bool | None = None,
+) -> TrainOutcome:
+    """Train ``spec`` in ``run`` until ``schedule.total_steps`` or until ``should_stop()``
+    turns true (then a full checkpoint is written first). Resumes from the newest verified
+    checkpoint that holds a replay."""
+    configure_torch(spec)
+    device = pick_device(spec.agent.device)
+    sch, ck = spec.schedule, spec.checkpoint
+    run.checkpoints.mkdir(parents=True, exist_ok=True)
+    ckpt_io.clean_temporaries(run.checkpoints)
+
+    pieces = build(spec, device)
+    env, agent, replay, rng = pieces.env, pieces.agent, pieces.replay, pieces.rng
+    latest = ckpt_io.latest_verified(run.checkpoints, need_replay=True)
+    if latest is not None and latest.step >= sch.total_steps:
+        log.info("run already finished: %s holds step %d of %d", latest.path, latest.step, sch.total_steps)
+        return TrainOutcome("already_finished", latest.step)
+    if latest is not None:
+        c, obs = restore(latest, pieces)
+        log.info("resumed from %s at step %d", latest.path.name, c.step)
+    else:
+        c, obs = Counters(), env.reset()
+        log.info("starting %s seed %d on %s", spec.name, spec.seed, device)
+
+    metrics = MetricsLog(run.metrics_jsonl, run.tensorboard, resume_step=c.step)
+    bar = _progress_bar(progress_bar, c.step, sch.total_steps)
+    recent_games: deque[float] = deque(maxlen=100)
+    loss_sum = torch.zeros((), device=device)
+    q_sum = torch.zeros((), device=device)
+    window_updates = 0
+    attempt_start_s = time.monotonic()
+    wall_at_start_s = c.train_wall_s
+    window_t, window_step = time.monotonic(), c.step
+    outcome: Literal["finished", "stopped"] = "finished"
+
+    try:
+        while c.step < sch.total_steps:
+            # act and step the environment
+            epsilon = epsilon_at(
+                c.step, sch.learning_starts, spec.agent.epsilon_start, spec.agent.epsilon_end,
+                spec.agent.epsilon_decay_steps,
+            )
+            action = agent.act(obs, epsilon, rng)
+            result = env.step(action)
+            replay.add(env.newest_frame(obs), action, result.reward, result.life_lost, result.truncated, c.game_start)
+            c.step += 1
+            c.life_return += result.reward
+            c.game_return += result.reward
+            c.game_steps += 1
+            c.game_start = False
+            if result.life_lost:
+                c.lives_lost += 1
+                metrics.write("life", c.step, life_return=c.life_return, lives_lost=c.lives_lost)
+                c.life_return = 0.0
+            if result.game_over or result.truncated:
+                replay.add_last(env.newest_frame(result.obs))
+                c.games += 1
+                recent_games.append(c.game_return)
+                metrics.write(
+                    "game", c.step, game_return=c.game_return, game_steps=c.game_steps,
+                    truncated=int(result.truncated), games=c.games,
+                )
+                c.life_return = c.game_return = 0.0
+                c.game_steps = 0
+                c.game_start = True
+                obs = env.reset()
+            else:
+                obs = result.obs
+
+            # learn
+            if c.step >= sch.learning_starts and c.step % sch.train_every == 0:
+                stats = agent.update(replay.sample(spec.replay.batch_size, rng))
+                c.updates += 1
+                loss_sum += stats.loss
+                q_sum += stats.mean_q
+                window_updates += 1
+            if c.step % sch.target_update_every == 0:
+                agent.sync_target()
+
+            # report
+            if bar is not None:
+                bar.update(1)
+            if c.step % sch.log_every_steps == 0 or c.step == sch.total_steps:
+                now = time.monotonic()
+                steps_per_s = (c.step - window_step) / max(now - window_t, 1e-9)
+                c.train_wall_s = wall_at_start_s + (now - attempt_start_s)
+                row: dict[str, float | int] = {
+                    "epsilon": epsilon, "steps_per_s": steps_per_s, "updates": c.updates,
+                    "lives_lost": c.lives_lost, "games": c.games, "train_wall_s": c.train_wall_s,
+                }
+                if window_updates:
+                    row["loss"] = float(loss_sum) / window_updates
+                    row["mean_q"] = float(q_sum) / window_updates
+                if recent_games:
+                    row["game_return_mean100"] = float(np.mean(recent_games))
+                metrics.write("train", c.step, **row)
+                _report(bar, spec, c, row, steps_per_s)
+                atomic_write_text(run.progress, _progress_json(c, sch.total_steps, steps_per_s))
+                loss_sum.zero_()
+                q_sum.zero_()
+                window_updates = 0
+                window_t, window_step = now, c.step
+
+            # checkpoint
+            stop = should_stop()
+            if stop or is_checkpoint_step(
+                c.step, sch.total_steps, ck.dense_every_steps, ck.dense_until_steps, ck.sparse_every_steps
+            ):
+                c.train_wall_s = wall_at_start_s + (time.monotonic() - attempt_start_s)
+                metrics.flush()
+                save(run, c, obs, pieces, ck.keep_replay_last)
+                if stop and c.step < sch.total_steps:
+                    outcome = "stopped"
+                    log.info("stop requested: checkpoint written at step %d", c.step)
+                    break
+    finally:
+        metrics.close()
+        if bar is not None:
+            bar.close()
+    if outcome == "finished":
+        log.info("finished: %d steps, %d games, %d lives lost, %.0f s of training",
+                 c.step, c.games, c.lives_lost, c.train_wall_s)
+    return TrainOutcome(outcome, c.step)
+
+
+def save(run: RunFolder, c: Counters, obs: np.ndarray, pieces: Pieces, keep_replay_last: int) -> None:
+    """A full checkpoint at ``c.step``: weights, optimizer, replay, every RNG, env, counters."""
+    agent = pieces.agent
+    t = time.monotonic()
+    torch_rng: dict[str, Any] = {"cpu": torch.get_rng_state()}
+    if torch.cuda.is_available():
+        torch_rng["cuda"] = torch.cuda.get_rng_state_all()
+    state = {
+        "counters": c.__dict__,
+        "rng": pieces.rng.bit_generator.state,
+        "env": pieces.env.get_state(),
+    }
+    arrays = {f"replay/{k}": v for k, v in pieces.replay.state_dict().items()}
+    arrays["obs"] = obs
+    ckpt_io.write_checkpoint(
+        run.checkpoint_dir(c.step),
+        c.step,
+        {
+            "model": agent.online.state_dict(),
+            "target": agent.target.state_dict(),
+            "optimizer": agent.optimizer.state_dict(),
+            "torch_rng": torch_rng,
+        },
+        arrays,
+        state,
+    )
+    ckpt_io.prune_replays(run.checkpoints, keep_replay_last)
+    log.info("checkpoint step %d written in %.2f s", c.step, time.monotonic() - t)
+
+
+def restore(ckpt: ckpt_io.Checkpoint, pieces: Pieces) -> tuple[Counters, np.ndarray]:
+    """Put every piece back as it was at ``ckpt``; returns the counters and current obs."""
+    agent = pieces.agent
+    dev = agent.device
+    agent.online.load_state_dict(ckpt_io.load_torch(ckpt, "model", dev))
+    agent.target.load_state_dict(ckpt_io.load_torch(ckpt, "target", dev))
+    agent.optimizer.load_state_dict(ckpt_io.load_torch(ckpt, "optimizer", dev))
+    torch_rng = ckpt_io.load_torch(ckpt, "torch_rng")
+    torch.set_rng_state(torch_rng["cpu"])
+    if "cuda" in torch_rng and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(torch_rng["cuda"])
+    replay_state = {
+        name: ckpt_io.load_array(ckpt, f"replay/{name}")
+        for name in ("frames", "actions", "rewards", "terminated", "truncated", "first", "last", "position")
+    }
+    pieces.replay.load_state_dict(replay_state)
+    state = ckpt_io.load_state(ckpt)
+    pieces.rng.bit_generator.state = state["rng"]
+    pieces.env.set_state(state["env"])
+    return Counters(**state["counters"]), ckpt_io.load_array(ckpt, "obs")
+
+
+def _progress_bar(enabled: bool | None, start: int, total: int) -> Any:
+    """tqdm on a terminal; plain log lines in batch logs."""
+    if enabled is None:
+        enabled = sys.stderr.isatty()
+    if not enabled:
+        return None
+    from tqdm import tqdm
+
+    return tqdm(total=total, initial=start, unit="step", dynamic_ncols=True, smoothing=0.05)
+
+
+def _report(bar: Any, spec: ExperimentSpec, c: Counters, row: dict[str, Any], steps_per_s: float) -> None:
+    ret = row.get("game_return_mean100")
+    ret_s = f"{ret:.1f}" if ret is not None else "-"
+    if bar is not None:
+        bar.set_postfix(eps=f"{row['epsilon']:.3f}", ret100=ret_s, games=c.games, refresh=False)
+        return
+    total = spec.schedule.total_steps
+    eta_s = (total - c.step) / steps_per_s if steps_per_s > 0 else float("inf")
+    loss = f"{row['loss']:.4f}" if "loss" in row else "-"
+    log.info(
+        "step %d/%d (%.1f%%) eps %.3f loss %s games %d lives %d return100 %s | %.0f steps/s ETA %s",
+        c.step, total, 100 * c.step / total, row["epsilon"], loss, c.games, c.lives_lost, ret_s,
+        steps_per_s, _fmt_duration(eta_s),
+    )
+
+
+def _fmt_duration(seconds: float) -> str:
+    if seconds == float("inf"):
+        return "?"
+    m, s = divmod(int(seconds), 60)
+    h, m = divmod(m, 60)
+    return f"{h}h{m:02d}m" if h else f"{m}m{s:02d}s"
+
+
+def _progress_json(c: Counters, total: int, steps_per_s: float) -> str:
+    import json
+
+    return json.dumps(
+        {"step": c.step, "total_steps": total, "steps_per_s": steps_per_s, "time": time.time(),
+         "games": c.games, "lives_lost": c.lives_lost}
+    )

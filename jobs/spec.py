@@ -1,0 +1,127 @@
+"""The experiment spec: one frozen, validated object from the command line to the trainer.
+
+Every field is described with its unit; defaults are the paper's (``shared/PAPER.md``). The
+spec is written to ``spec.json`` in the run folder before anything else happens.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+
+class _Frozen(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+
+class EnvSpec(_Frozen):
+    observation: Literal["image", "ram", "cartpole"] = Field(
+        "image",
+        description="image: 84x84 grey screens, stacked; ram: the 128 console RAM bytes as 1024 "
+        "bits; cartpole: CartPole-v1, a small task that proves the learner learns.",
+    )
+    noop_max: int = Field(30, ge=0, description="Most no-op actions at a game's start (agent steps).")
+    frame_skip: int = Field(4, ge=1, description="Emulator frames per agent step.")
+    frame_stack: int = Field(4, ge=1, description="Frames stacked per image observation.")
+    max_episode_steps: int | None = Field(
+        None, gt=0, description="Truncate a training game after this many agent steps (None: never)."
+    )
+
+
+class AgentSpec(_Frozen):
+    learning_rate: float = Field(1e-3, gt=0, le=1, description="Adam step size (the paper's text: 0.001).")
+    adam_eps: float = Field(1e-7, gt=0, description="Adam epsilon (Keras' default, the paper's code).")
+    gamma: float = Field(0.99, gt=0, le=1, description="Discount per agent step.")
+    max_grad_norm: float = Field(1.0, gt=0, description="Gradient-norm clipping threshold.")
+    epsilon_start: float = Field(0.9, ge=0, le=1, description="Epsilon when the decay begins.")
+    epsilon_end: float = Field(0.1, ge=0, le=1, description="Epsilon after the decay.")
+    epsilon_decay_steps: int = Field(
+        1_000_000, ge=0, description="Agent steps of linear decay after the random phase."
+    )
+    mlp_hidden_sizes: tuple[int, ...] = Field(
+        (256, 256, 128), description="Hidden widths of the MLP (RAM and CartPole agents)."
+    )
+    device: Literal["auto", "cpu", "cuda"] = Field("auto", description="auto: CUDA when present.")
+    deterministic: bool = Field(
+        True, description="Deterministic torch kernels, so a resumed run equals an uninterrupted one."
+    )
+    torch_threads: int | None = Field(
+        None, ge=1, description="CPU threads for torch (None: torch's default)."
+    )
+
+
+class ReplaySpec(_Frozen):
+    capacity: int = Field(50_000, gt=0, description="Transitions held (the paper: 50,000).")
+    batch_size: int = Field(32, gt=0, description="Transitions per update.")
+
+
+class ScheduleSpec(_Frozen):
+    total_steps: int = Field(13_500_000, gt=0, description="Agent steps to train for (the paper: 13.5M).")
+    learning_starts: int = Field(
+        50_000, ge=0, description="Agent steps of uniformly random actions before updates begin."
+    )
+    train_every: int = Field(4, gt=0, description="Agent steps between updates.")
+    target_update_every: int = Field(10_000, gt=0, description="Agent steps between target copies.")
+    log_every_steps: int = Field(10_000, gt=0, description="Agent steps between metric lines.")
+
+
+class CheckpointSpec(_Frozen):
+    dense_every_steps: int = Field(100_000, gt=0, description="Checkpoint interval early on (agent steps).")
+    dense_until_steps: int = Field(1_000_000, ge=0, description="Where the dense interval ends (agent steps).")
+    sparse_every_steps: int = Field(500_000, gt=0, description="Checkpoint interval afterwards (agent steps).")
+    keep_replay_last: int = Field(
+        1, ge=1, description="Newest checkpoints that keep the replay; the others keep weights only."
+    )
+
+
+class ResourcesSpec(_Frozen):
+    partition: str | None = Field(None, description="SLURM partition (None: the cluster's default).")
+    gpus: int = Field(1, ge=0, description="GPUs per job on SLURM (local jobs use what is there).")
+    cpus: int = Field(4, ge=1, description="CPU cores per job.")
+    mem_gb: int = Field(16, ge=1, description="Memory per job (GiB).")
+    time_limit_min: int = Field(24 * 60, ge=1, description="Wall-clock limit of one job attempt (minutes).")
+    account: str | None = Field(None, description="SLURM account to charge (None: the default).")
+    qos: str | None = Field(None, description="SLURM quality of service (None: the default).")
+    extra_sbatch: dict[str, str] = Field(
+        default_factory=dict, description="Extra sbatch options, name -> value (without --)."
+    )
+    warning_lead_s: int = Field(
+        120, ge=10, description="Seconds before the time limit at which the warning signal comes."
+    )
+    max_failures: int = Field(3, ge=0, description="Crash resumes allowed before the run fails.")
+    max_timeouts: int = Field(100, ge=0, description="Timeout requeues allowed.")
+
+
+class ExperimentSpec(_Frozen):
+    name: str = Field(description="Experiment name (the file name in jobs/experiments/).")
+    seed: int = Field(0, ge=0, description="Seeds the env, exploration, sampling and weights.")
+    env: EnvSpec = Field(default_factory=EnvSpec)
+    agent: AgentSpec = Field(default_factory=AgentSpec)
+    replay: ReplaySpec = Field(default_factory=ReplaySpec)
+    schedule: ScheduleSpec = Field(default_factory=ScheduleSpec)
+    checkpoint: CheckpointSpec = Field(default_factory=CheckpointSpec)
+    resources: ResourcesSpec = Field(default_factory=ResourcesSpec)
+
+    @model_validator(mode="after")
+    def _consistent(self) -> ExperimentSpec:
+        s, r = self.schedule, self.replay
+        if r.batch_size > r.capacity:
+            raise ValueError(
+                f"replay.batch_size ({r.batch_size}) must be at most replay.capacity ({r.capacity})"
+            )
+        if s.learning_starts > s.total_steps:
+            raise ValueError(
+                f"schedule.learning_starts ({s.learning_starts}) must be at most "
+                f"schedule.total_steps ({s.total_steps})"
+            )
+        if s.learning_starts < r.batch_size:
+            raise ValueError(
+                f"schedule.learning_starts ({s.learning_starts}) must be at least "
+                f"replay.batch_size ({r.batch_size}): updates need a batch's worth of transitions"
+            )
+        if self.agent.epsilon_end > self.agent.epsilon_start:
+            raise ValueError("agent.epsilon_end must be at most agent.epsilon_start")
+        if self.env.observation == "image" and r.capacity <= self.env.frame_stack:
+            raise ValueError(f"replay.capacity must exceed env.frame_stack ({self.env.frame_stack})")
+        return self
