@@ -1,0 +1,58 @@
+# Every target sets up what it needs: a fresh machine runs `make submit EXP=...` or `make test`.
+SHELL := /bin/bash
+.DEFAULT_GOAL := help
+
+PYTHON ?= python3
+VENV ?= .venv
+PY := $(VENV)/bin/python
+# The CPU wheel of this pin lies on the project's machines; on a GPU cluster set TORCH_SPEC to
+# the CUDA build you want. Installed first, so no dependency range pulls a multi-GB CUDA torch.
+TORCH_SPEC ?= torch==2.13.0
+
+EXP ?=
+SEED ?=
+SEEDS ?=
+OVERRIDES ?=
+CLUSTER ?= auto
+WAIT ?=
+RUNS ?= runs
+RESULTS ?= results
+EPISODES ?= 100
+PYTEST_ARGS ?=
+
+WAIT_FLAG := $(if $(filter 1 yes true,$(WAIT)),--wait)
+RUN_ARGS := --runs "$(RUNS)" $(if $(EXP),--exp "$(EXP)") $(if $(SEED),--seed "$(SEED)")
+
+.PHONY: help venv submit status logs cancel test lint slurm-up slurm-down
+
+help:
+	@echo "make submit EXP=<experiment> [SEED=n | SEEDS=0-4] [OVERRIDES='a.b=v ...'] [CLUSTER=auto|local|slurm|debug] [WAIT=1] [RUNS=runs/]"
+	@echo "make status | make logs EXP=.. SEED=.. | make cancel EXP=.. [SEED=..]"
+	@echo "make test | make lint | make slurm-up"
+
+$(VENV)/.installed: pyproject.toml
+	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --disable-pip-version-check "$(TORCH_SPEC)"
+	$(PY) -m pip install -q --disable-pip-version-check -e ".[dev]"
+	@touch $@
+
+venv: $(VENV)/.installed
+
+submit: venv
+	@$(PY) -m jobs submit --exp "$(EXP)" --runs "$(RUNS)" --cluster "$(CLUSTER)" $(WAIT_FLAG) \
+		$(if $(SEED),--seed "$(SEED)") $(if $(SEEDS),--seeds "$(SEEDS)") --overrides "$(OVERRIDES)"
+
+status: venv
+	@$(PY) -m jobs status --runs "$(RUNS)"
+
+logs: venv
+	@$(PY) -m jobs logs $(RUN_ARGS)
+
+cancel: venv
+	@$(PY) -m jobs cancel $(RUN_ARGS)
+
+test: venv
+	$(PY) -m pytest -q $(PYTEST_ARGS)
+
+lint: venv
+	$(VENV)/bin/ruff check .

@@ -1,0 +1,187 @@
+"""``python -m jobs submit|status|logs|cancel`` (the Makefile calls this).
+
+The entry point: the only place that reads argv. User mistakes end in one message and exit
+status 2, with nothing written or submitted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+from jobs.catalogue import SpecError, load_experiment, parse_overrides
+
+EXIT_USAGE = 2
+
+
+def parse_seeds(text: str) -> list[int]:
+    """``"0-4"`` -> [0..4]; ``"1,3,7"`` -> [1, 3, 7]; ranges and lists may mix."""
+    seeds: list[int] = []
+    try:
+        for part in text.replace(" ", ",").split(","):
+            if not part:
+                continue
+            lo, sep, hi = part.partition("-")
+            seeds.extend(range(int(lo), int(hi) + 1) if sep else [int(lo)])
+    except ValueError:
+        raise SpecError(f"SEEDS={text!r}: expected a range like 0-4 or a list like 0,2,5") from None
+    if not seeds or any(s < 0 for s in seeds) or len(set(seeds)) != len(seeds):
+        raise SpecError(f"SEEDS={text!r}: expected distinct non-negative seeds, e.g. 0-4 or 0,2,5")
+    return seeds
+
+
+def cmd_submit(args: argparse.Namespace) -> int:
+    from jobs import submit as sub
+
+    cluster = sub.resolve_cluster(args.cluster)
+    overrides = parse_overrides(args.overrides)
+    if args.seeds:
+        seeds: list[int | None] = list(parse_seeds(args.seeds))
+    else:
+        seeds = [int(args.seed) if args.seed not in (None, "") else None] if args.seed is None or str(args.seed).isdigit() else []
+        if not seeds:
+            raise SpecError(f"SEED={args.seed!r}: expected a non-negative integer")
+    specs = [load_experiment(args.exp, seed, overrides) for seed in seeds]
+    runs_root = Path(args.runs)
+    pending = []
+    for spec in specs:
+        run, finished = sub.check_run_folder(spec, runs_root)
+        if finished:
+            print(f"{spec.name} seed {spec.seed}: already finished ({run.root}); nothing to do")
+        else:
+            pending.append(spec)
+    if not pending:
+        return 0
+    _refuse_if_running(pending, runs_root)
+    submitted = sub.submit(pending, runs_root, cluster)
+    for s in submitted:
+        print(f"submitted {s.spec.name} seed {s.spec.seed} as {cluster} job {s.job.job_id}")
+        print(f"  run folder: {s.run.root}")
+        print(f"  follow:     make logs EXP={s.spec.name} SEED={s.spec.seed}   (tail -f {s.job.paths.stdout})")
+    if cluster == "debug" or args.wait:
+        return _wait(submitted)
+    return 0
+
+
+def _refuse_if_running(specs: list, runs_root: Path) -> None:
+    from dqn_core.run_folder import RunFolder
+    from jobs.status import job_info, live_state
+
+    for spec in specs:
+        run = RunFolder.of(runs_root, spec.name, spec.seed)
+        info = job_info(run)
+        state = live_state(info)
+        if state is not None and info is not None:
+            raise SpecError(
+                f"{spec.name} seed {spec.seed} is already {state.lower()} as job {info['job_id']}; "
+                f"see `make status`, or `make cancel EXP={spec.name} SEED={spec.seed}`"
+            )
+
+
+def _wait(submitted: list) -> int:
+    status = 0
+    for s in submitted:
+        try:
+            result = s.job.result()
+            print(f"{s.spec.name} seed {s.spec.seed}: {result}")
+        except Exception as e:  # the job's own error, already in its log
+            print(f"{s.spec.name} seed {s.spec.seed}: job failed: {str(e).strip().splitlines()[-1]}", file=sys.stderr)
+            print(f"  log: {s.job.paths.stderr}", file=sys.stderr)
+            status = 1
+    return status
+
+
+def cmd_status(args: argparse.Namespace) -> int:
+    from jobs.status import all_runs, format_table, run_status
+
+    runs = all_runs(Path(args.runs))
+    statuses = [s for s in (run_status(r) for r in runs) if s is not None]
+    if not statuses:
+        print(f"no runs under {args.runs}")
+        return 0
+    print(format_table(statuses))
+    return 0
+
+
+def _selected_runs(args: argparse.Namespace) -> list:
+    from dqn_core.run_folder import RunFolder
+    from jobs.status import all_runs
+
+    if not args.exp:
+        raise SpecError("EXP is required, e.g. make logs EXP=image-50k-buffer SEED=0")
+    runs = [r for r in all_runs(Path(args.runs)) if r.root.parent.name == args.exp]
+    if args.seed not in (None, ""):
+        runs = [r for r in runs if r.root == RunFolder.of(args.runs, args.exp, int(args.seed)).root]
+    if not runs:
+        raise SpecError(f"no run of {args.exp}{' seed ' + str(args.seed) if args.seed else ''} under {args.runs}")
+    return runs
+
+
+def cmd_logs(args: argparse.Namespace) -> int:
+    from jobs.status import job_info
+
+    runs = _selected_runs(args)
+    info = job_info(runs[0])
+    if not info:
+        raise SpecError(f"{runs[0].root} was never submitted")
+    path = info["logs"]
+    if args.no_follow:
+        print(Path(path).read_text() if Path(path).exists() else f"(no log yet at {path})")
+        return 0
+    print(f"==> {path}", flush=True)
+    os.execvp("tail", ["tail", "-n", "50", "-F", path])
+    return 0  # unreachable
+
+
+def cmd_cancel(args: argparse.Namespace) -> int:
+    import signal as _signal
+
+    from jobs.status import job_info, live_state
+
+    for run in _selected_runs(args):
+        info = job_info(run)
+        if not info or live_state(info) is None:
+            print(f"{run.root}: no live job")
+            continue
+        if info["cluster"] == "slurm":
+            subprocess.run(["scancel", str(info["job_id"])], check=False)
+        else:
+            os.kill(int(info["job_id"]), _signal.SIGINT)
+        print(f"{run.root}: cancelled job {info['job_id']}")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m jobs", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+    p = sub.add_parser("submit", help="submit an experiment (SLURM when sbatch exists, else local)")
+    p.add_argument("--exp", required=True)
+    p.add_argument("--seed", default=None)
+    p.add_argument("--seeds", default=None, help="a range (0-4) or a list (0,2,5): one job array")
+    p.add_argument("--overrides", default="", help='dotted overrides, e.g. "replay.capacity=100000"')
+    p.add_argument("--cluster", default="auto")
+    p.add_argument("--wait", action="store_true")
+    p.add_argument("--runs", default="runs")
+    p.set_defaults(fn=cmd_submit)
+    for name, fn, help_ in (("status", cmd_status, "one line per run"), ("logs", cmd_logs, "follow a run's log"),
+                            ("cancel", cmd_cancel, "cancel a run's job")):
+        q = sub.add_parser(name, help=help_)
+        q.add_argument("--runs", default="runs")
+        q.add_argument("--exp", default=None)
+        q.add_argument("--seed", default=None)
+        if name == "logs":
+            q.add_argument("--no-follow", action="store_true")
+        q.set_defaults(fn=fn)
+    args = parser.parse_args(argv)
+    try:
+        return args.fn(args)
+    except SpecError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return EXIT_USAGE
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,106 @@
+"""Named experiments (``jobs/experiments/<name>.toml``) plus dotted overrides -> one spec.
+
+Every way a user can get a spec wrong ends here, as a :class:`SpecError` whose message names
+the field and what is allowed; nothing has been written or submitted yet when it is raised.
+"""
+
+from __future__ import annotations
+
+import shlex
+import tomllib
+from pathlib import Path
+from typing import Any
+
+from pydantic import BaseModel, ValidationError
+
+from jobs.spec import ExperimentSpec
+
+EXPERIMENTS_DIR = Path(__file__).parent / "experiments"
+
+
+class SpecError(Exception):
+    """A user's mistake in an experiment name, a spec file or an override."""
+
+
+def known_experiments() -> list[str]:
+    return sorted(p.stem for p in EXPERIMENTS_DIR.glob("*.toml"))
+
+
+def parse_overrides(text: str | list[str] | None) -> list[str]:
+    """``"a.b=1 c.d=x"`` (as the Makefile passes it) or a list -> ``["a.b=1", "c.d=x"]``."""
+    if not text:
+        return []
+    return shlex.split(text) if isinstance(text, str) else list(text)
+
+
+def load_experiment(name: str, seed: int | None = None, overrides: list[str] | None = None) -> ExperimentSpec:
+    """The validated spec of experiment ``name`` with ``overrides`` applied, then ``seed``."""
+    path = EXPERIMENTS_DIR / f"{name}.toml"
+    if not name or not path.is_file():
+        raise SpecError(f"unknown experiment {name!r}; known experiments: {', '.join(known_experiments())}")
+    try:
+        data: dict[str, Any] = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as e:
+        raise SpecError(f"{path}: not valid TOML: {e}") from e
+    data["name"] = name
+    for item in overrides or []:
+        _apply_override(data, item)
+    if seed is not None:
+        data["seed"] = seed
+    return validate(data)
+
+
+def validate(data: dict[str, Any]) -> ExperimentSpec:
+    try:
+        return ExperimentSpec.model_validate(data)
+    except ValidationError as e:
+        raise SpecError(format_validation_error(e)) from None
+
+
+def _apply_override(data: dict[str, Any], item: str) -> None:
+    key, sep, raw = item.partition("=")
+    key = key.strip()
+    if not sep or not key:
+        raise SpecError(f"override {item!r} is not of the form dotted.path=value (e.g. replay.capacity=100000)")
+    parts = key.split(".")
+    node = data
+    for i, part in enumerate(parts[:-1]):
+        child = node.setdefault(part, {})
+        if not isinstance(child, dict):
+            raise SpecError(f"override {key}: {'.'.join(parts[: i + 1])} is a value, not a section")
+        node = child
+    node[parts[-1]] = _parse_value(raw.strip())
+
+
+def _parse_value(raw: str) -> Any:
+    """A TOML value (``100000``, ``1e-4``, ``true``, ``[64, 64]``, ``"x"``); else the raw string."""
+    try:
+        return tomllib.loads(f"v = {raw}")["v"]
+    except tomllib.TOMLDecodeError:
+        return raw
+
+
+def format_validation_error(error: ValidationError) -> str:
+    """One line per problem: ``field.path: what is wrong (allowed: ...; got ...)``."""
+    lines = []
+    for err in error.errors():
+        loc = ".".join(str(p) for p in err["loc"])
+        if err["type"] == "extra_forbidden":
+            allowed = _allowed_fields(err["loc"][:-1])
+            lines.append(f"{loc}: unknown field; allowed here: {', '.join(allowed)}")
+        elif err["type"] == "value_error":
+            msg = str(err.get("ctx", {}).get("error", err["msg"]))
+            lines.append(f"{loc + ': ' if loc else ''}{msg}")
+        else:
+            lines.append(f"{loc}: {err['msg']} (got {err.get('input')!r})")
+    return "invalid spec:\n  " + "\n  ".join(lines)
+
+
+def _allowed_fields(loc: tuple[Any, ...]) -> list[str]:
+    model: type[BaseModel] = ExperimentSpec
+    for part in loc:
+        annotation = model.model_fields[str(part)].annotation
+        if not (isinstance(annotation, type) and issubclass(annotation, BaseModel)):
+            return []
+        model = annotation
+    return list(model.model_fields)

@@ -1,0 +1,108 @@
+"""The submitit callable: opens the run folder, records the attempt, trains, and requeues.
+
+It carries only the spec. Every kind of restart (pre-emption, timeout, node failure, crash
+retry, a manual resubmit) resumes the same way: from the run folder's newest checkpoint.
+"""
+
+from __future__ import annotations
+
+import logging
+import signal
+import sys
+import threading
+import time
+import traceback
+from typing import Any
+
+import submitit
+
+from dqn_core import checkpoint as ckpt_io
+from dqn_core.run_folder import RunFolder
+from dqn_core.trainer import train
+from jobs import ledger
+from jobs.spec import ExperimentSpec
+
+log = logging.getLogger("jobs.job")
+
+
+class RunFailed(RuntimeError):
+    """The run gave up: it crashed more often than ``resources.max_failures`` allows."""
+
+
+class TrainingJob:
+    def __init__(self, spec: ExperimentSpec, runs_root: str) -> None:
+        self.spec = spec
+        self.runs_root = runs_root
+
+    def __call__(self) -> str:
+        _setup_logging()
+        spec = self.spec
+        run = RunFolder.of(self.runs_root, spec.name, spec.seed)
+        env = submitit.JobEnvironment()
+        job_id = env.job_id if env.activated() else "debug"
+        attempt = ledger.start_attempt(run.ledger, job_id)
+        started_s = time.monotonic()
+        warned = threading.Event()
+        forward = _intercept_warning_signal(warned)
+        log.info("attempt %d of %s seed %d (job %s) in %s", attempt, spec.name, spec.seed, job_id, run.root)
+        try:
+            outcome = train(spec, run, should_stop=warned.is_set)
+        except Exception as e:
+            step = _newest_step(run)
+            ledger.end_attempt(run.ledger, attempt, "crash", step, f"{type(e).__name__}: {e}")
+            crashes = ledger.summarize(ledger.read(run.ledger)).crashes
+            log.error("attempt %d crashed at checkpoint step %s:\n%s", attempt, step, traceback.format_exc())
+            if crashes <= spec.resources.max_failures and env.activated():
+                log.info("crash %d of %d allowed: requeueing", crashes, spec.resources.max_failures)
+                env._requeue(0)  # SLURM: scontrol requeue; local: exit code 144 reruns the job
+                sys.exit(-1)
+            ledger.end_attempt(run.ledger, attempt, "failed", step, f"gave up after {crashes} crashes")
+            raise RunFailed(f"{spec.name} seed {spec.seed} failed after {crashes} crashes: {e}") from e
+        if outcome.status == "stopped":
+            elapsed_s = time.monotonic() - started_s
+            limit_s = spec.resources.time_limit_min * 60
+            timed_out = elapsed_s >= min(0.8 * limit_s, limit_s - 600)
+            ledger.end_attempt(run.ledger, attempt, "timeout" if timed_out else "preempted", outcome.step)
+            forward()  # submitit's own handler: checkpoint() -> requeue -> exit
+            return "stopped"
+        ledger.end_attempt(run.ledger, attempt, outcome.status, outcome.step)
+        return outcome.status
+
+    def checkpoint(self, *args: Any, **kwargs: Any) -> submitit.helpers.DelayedSubmission:
+        """State lives in the run folder, so the next attempt is just this job again."""
+        return submitit.helpers.DelayedSubmission(TrainingJob(self.spec, self.runs_root))
+
+
+def _intercept_warning_signal(warned: threading.Event) -> Any:
+    """Replace submitit's warning-signal handler (which would requeue mid-step) by one that
+    asks the trainer to finish its step and write a full checkpoint; returns a function that
+    then hands over to submitit's handler."""
+    sig = submitit.JobEnvironment._usr_sig()
+    original = signal.getsignal(sig)
+
+    def on_warning(signum: int, frame: Any) -> None:
+        log.warning("warning signal %s: checkpointing after this step", signal.Signals(signum).name)
+        warned.set()
+
+    signal.signal(sig, on_warning)
+
+    def forward() -> None:
+        if callable(original):
+            original(sig, None)
+
+    return forward
+
+
+def _newest_step(run: RunFolder) -> int | None:
+    dirs = ckpt_io.committed_dirs(run.checkpoints)
+    return int(dirs[0].name.split("-")[1]) if dirs else None
+
+
+def _setup_logging() -> None:
+    root = logging.getLogger()
+    if not any(getattr(h, "_dqn", False) for h in root.handlers):
+        handler = logging.StreamHandler(sys.stdout)
+        handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+        handler._dqn = True  # type: ignore[attr-defined]
+        root.addHandler(handler)
+        root.setLevel(logging.INFO)

@@ -1,0 +1,142 @@
+"""One line per run, from the run folders (the truth) plus squeue for live SLURM state.
+
+No accounting database is needed: ``sacct`` is missing on many small clusters.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from dqn_core import checkpoint as ckpt_io
+from dqn_core.run_folder import RunFolder
+from jobs import ledger
+
+
+@dataclass(frozen=True)
+class RunStatus:
+    experiment: str
+    seed: int
+    state: str
+    step: int
+    total_steps: int
+    newest_checkpoint: int | None
+    attempts: str
+    job_id: str
+    log_age_s: float | None
+    steps_per_s: float | None
+    eta_s: float | None
+    error: str | None
+
+
+def job_info(run: RunFolder) -> dict[str, Any] | None:
+    path = run.root / "job.json"
+    return json.loads(path.read_text()) if path.exists() else None
+
+
+def live_state(info: dict[str, Any] | None) -> str | None:
+    """PENDING/RUNNING/... from the scheduler, or None when the job is not alive."""
+    if not info:
+        return None
+    job_id = str(info["job_id"])
+    if info["cluster"] == "local":
+        pid = int(job_id)
+        try:
+            os.kill(pid, 0)
+        except (ProcessLookupError, PermissionError):
+            return None
+        try:  # a finished child that no one reaped is a zombie: not alive
+            if Path(f"/proc/{pid}/stat").read_text().split()[2] == "Z":
+                return None
+        except OSError:
+            return None
+        return "RUNNING"
+    if info["cluster"] == "slurm":
+        try:
+            out = subprocess.run(["squeue", "-h", "-j", job_id, "-o", "%T"], capture_output=True,
+                                 text=True, timeout=30)
+        except (OSError, subprocess.TimeoutExpired):
+            return None
+        states = out.stdout.split()
+        return states[0] if states else None
+    return None
+
+
+def run_status(run: RunFolder) -> RunStatus | None:
+    if not run.spec_path.exists():
+        return None
+    spec = json.loads(run.spec_path.read_text())
+    total = int(spec["schedule"]["total_steps"])
+    dirs = ckpt_io.committed_dirs(run.checkpoints)
+    newest = None
+    for d in dirs:
+        try:
+            newest = ckpt_io.verify(d, deep=False).step
+            break
+        except ckpt_io.CheckpointError:
+            continue
+    progress = json.loads(run.progress.read_text()) if run.progress.exists() else {}
+    step = int(progress.get("step", newest or 0))
+    records = ledger.read(run.ledger)
+    summary = ledger.summarize(records)
+    info = job_info(run)
+    live = live_state(info)
+    last = summary.last or {}
+    error = None
+    if newest is not None and newest >= total:
+        state = "finished"
+    elif last.get("cause") == "failed":
+        state, error = "failed", last.get("error")
+    elif live is not None:
+        requeued = last.get("event") == "end" and last.get("cause") in ("preempted", "timeout", "crash")
+        state = "requeued" if (live == "PENDING" and requeued) else live.lower()
+    elif info is None:
+        state = "not submitted"
+    else:
+        state = "stopped" if records else "lost"
+    if state != "failed" and last.get("cause") == "crash":
+        error = last.get("error")
+    logs = Path(info["logs"]) if info else None
+    log_age = time.time() - logs.stat().st_mtime if logs and logs.exists() else None
+    sps = progress.get("steps_per_s")
+    eta = (total - step) / sps if sps and state in ("running", "requeued", "pending") else None
+    causes = ", ".join(f"{k} {v}" for k, v in sorted(summary.by_cause.items()))
+    if summary.lost:
+        causes += (", " if causes else "") + f"killed {summary.lost}"
+    return RunStatus(spec["name"], int(spec["seed"]), state, step, total, newest,
+                     f"{summary.attempts} ({causes})" if causes else str(summary.attempts),
+                     str(info["job_id"]) if info else "-", log_age, sps, eta, error)
+
+
+def all_runs(runs_root: Path) -> list[RunFolder]:
+    return [RunFolder(p.parent) for p in sorted(runs_root.glob("*/seed-*/spec.json"))]
+
+
+def _fmt_s(seconds: float | None) -> str:
+    if seconds is None:
+        return "-"
+    m, s = divmod(int(seconds), 60)
+    h, m = divmod(m, 60)
+    return f"{h}h{m:02d}m" if h else f"{m}m{s:02d}s"
+
+
+def format_table(statuses: list[RunStatus]) -> str:
+    header = ["experiment", "seed", "state", "steps", "checkpoint", "attempts", "job", "log age", "steps/s", "ETA"]
+    rows = [header]
+    for s in statuses:
+        rows.append([
+            s.experiment, str(s.seed), s.state, f"{s.step}/{s.total_steps}",
+            "-" if s.newest_checkpoint is None else str(s.newest_checkpoint), s.attempts, s.job_id,
+            _fmt_s(s.log_age_s), "-" if s.steps_per_s is None else f"{s.steps_per_s:.0f}", _fmt_s(s.eta_s),
+        ])
+    widths = [max(len(r[i]) for r in rows) for i in range(len(header))]
+    lines = ["  ".join(c.ljust(w) for c, w in zip(r, widths, strict=True)) for r in rows]
+    for s in statuses:
+        if s.error:
+            lines.append(f"{s.experiment} seed {s.seed}: {s.state}: {s.error}")
+    return "\n".join(lines)

@@ -1,0 +1,147 @@
+"""``spec.resources`` -> a submitit executor, and submission. The one place that knows
+submitit's parameter names and SLURM's options."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import shutil
+import sys
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import submitit
+
+from dqn_core import checkpoint as ckpt_io
+from dqn_core.metrics import atomic_write_text
+from dqn_core.run_folder import RunFolder
+from jobs.catalogue import SpecError
+from jobs.job import TrainingJob
+from jobs.spec import ExperimentSpec
+
+CLUSTERS = ("auto", "local", "slurm", "debug")
+
+
+@dataclass(frozen=True)
+class Submitted:
+    spec: ExperimentSpec
+    run: RunFolder
+    job: Any  # submitit.Job
+
+
+def resolve_cluster(cluster: str) -> str:
+    if cluster not in CLUSTERS:
+        raise SpecError(f"CLUSTER={cluster!r} is not one of {', '.join(CLUSTERS)}")
+    has_slurm = shutil.which("sbatch") is not None
+    if cluster == "auto":
+        return "slurm" if has_slurm else "local"
+    if cluster == "slurm" and not has_slurm:
+        raise SpecError("CLUSTER=slurm but sbatch is not on PATH (try `make slurm-up`, or CLUSTER=local)")
+    return cluster
+
+
+def spec_json(spec: ExperimentSpec) -> str:
+    return json.dumps(spec.model_dump(mode="json"), indent=2, sort_keys=True) + "\n"
+
+
+def check_run_folder(spec: ExperimentSpec, runs_root: Path) -> tuple[RunFolder, bool]:
+    """The run folder of ``spec`` and whether it has already finished. Refuses (SpecError) a
+    folder whose spec.json differs: one run folder, one spec. Writes nothing."""
+    run = RunFolder.of(runs_root, spec.name, spec.seed)
+    if run.spec_path.exists():
+        existing = json.loads(run.spec_path.read_text())
+        if existing != spec.model_dump(mode="json"):
+            changed = sorted(_diff(existing, spec.model_dump(mode="json")))
+            raise SpecError(
+                f"{run.root} already holds a run of a different spec (differs in: {', '.join(changed)}); "
+                "resume it with the same spec, or choose another RUNS or SEED"
+            )
+    latest = ckpt_io.latest_verified(run.checkpoints, need_replay=False)
+    finished = latest is not None and latest.step >= spec.schedule.total_steps
+    return run, finished
+
+
+def _diff(a: Any, b: Any, prefix: str = "") -> Iterator[str]:
+    if isinstance(a, dict) and isinstance(b, dict):
+        for k in a.keys() | b.keys():
+            yield from _diff(a.get(k), b.get(k), f"{prefix}{k}.")
+    elif a != b:
+        yield prefix.rstrip(".")
+
+
+def make_executor(spec: ExperimentSpec, cluster: str, folder: Path) -> submitit.Executor:
+    """Map ``spec.resources`` onto submitit's parameters for ``cluster``."""
+    r = spec.resources
+    executor = submitit.AutoExecutor(folder=folder, cluster=cluster, )
+    if cluster == "slurm":
+        executor.update_parameters(slurm_max_num_timeout=r.max_timeouts)
+    params: dict[str, Any] = {
+        "name": f"{spec.name}",
+        "timeout_min": r.time_limit_min,
+        "cpus_per_task": r.cpus,
+        "mem_gb": r.mem_gb,
+        "tasks_per_node": 1,
+        "nodes": 1,
+    }
+    if cluster == "slurm":
+        params["gpus_per_node"] = r.gpus
+        params["slurm_signal_delay_s"] = r.warning_lead_s
+        if r.partition:
+            params["slurm_partition"] = r.partition
+        if r.account:
+            params["slurm_account"] = r.account
+        if r.qos:
+            params["slurm_qos"] = r.qos
+        params["slurm_additional_parameters"] = {"requeue": True, **r.extra_sbatch}
+    executor.update_parameters(**params)
+    return executor
+
+
+@contextlib.contextmanager
+def _detached_stdio(log_path: Path) -> Iterator[None]:
+    """A local job's controller inherits our stdout/stderr; point them at a log file while it
+    starts, so `make submit` (and a pipe reading it) can end while the job goes on."""
+    log_path.parent.mkdir(parents=True, exist_ok=True)
+    sys.stdout.flush()
+    sys.stderr.flush()
+    saved = [os.dup(0), os.dup(1), os.dup(2)]
+    with open(os.devnull, "rb") as devnull, open(log_path, "ab") as log:
+        os.dup2(devnull.fileno(), 0)
+        os.dup2(log.fileno(), 1)
+        os.dup2(log.fileno(), 2)
+        try:
+            yield
+        finally:
+            for fd, copy in enumerate(saved):
+                os.dup2(copy, fd)
+                os.close(copy)
+
+
+def submit(specs: list[ExperimentSpec], runs_root: Path, cluster: str) -> list[Submitted]:
+    """Write each run's spec.json, then submit all runs (one job array when several)."""
+    runs = [check_run_folder(spec, runs_root)[0] for spec in specs]
+    # one submitit folder per submission: a job array shares it
+    logs = runs[0].logs if len(runs) == 1 else runs_root / specs[0].name / "array-logs"
+    executor = make_executor(specs[0], cluster, logs / "%j")
+    for spec, run in zip(specs, runs, strict=True):
+        run.root.mkdir(parents=True, exist_ok=True)
+        if not run.spec_path.exists():
+            atomic_write_text(run.spec_path, spec_json(spec))
+    jobs_: list[Any] = []
+    detach = _detached_stdio(logs / "controller.log") if cluster == "local" else contextlib.nullcontext()
+    with detach:
+        if len(specs) == 1:
+            jobs_.append(executor.submit(TrainingJob(specs[0], str(runs_root))))
+        else:
+            with executor.batch():
+                for spec in specs:
+                    jobs_.append(executor.submit(TrainingJob(spec, str(runs_root))))
+    out = []
+    for spec, run, job in zip(specs, runs, jobs_, strict=True):
+        atomic_write_text(run.root / "job.json", json.dumps(
+            {"cluster": cluster, "job_id": str(job.job_id), "logs": str(job.paths.stdout)}) + "\n")
+        out.append(Submitted(spec, run, job))
+    return out

@@ -1,0 +1,64 @@
+import numpy as np
+import torch
+from torch import nn
+
+from dqn_core.agent import DQNAgent
+from dqn_core.replay import Batch
+
+
+class TableQ(nn.Module):
+    """Q(s) = a learnable row per integer state: easy to compute targets by hand."""
+
+    def __init__(self, table: list[list[float]]) -> None:
+        super().__init__()
+        self.table = nn.Parameter(torch.tensor(table))
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.table[obs.long().squeeze(-1)]
+
+
+def make_agent(gamma: float = 0.9) -> DQNAgent:
+    table = [[0.0, 1.0], [2.0, 5.0], [3.0, -1.0]]
+    agent = DQNAgent(TableQ(table), TableQ(table), 2, learning_rate=0.1, gamma=gamma, max_grad_norm=100.0,
+                     adam_eps=1e-8, device=torch.device("cpu"))
+    with torch.no_grad():  # a target that differs from the online net
+        agent.target.table.copy_(torch.tensor([[0.0, 0.0], [10.0, 4.0], [-2.0, 6.0]]))
+    return agent
+
+
+def test_td_target_and_huber_loss_on_a_hand_built_batch():
+    agent = make_agent(gamma=0.9)
+    batch = Batch(
+        obs=np.array([[0], [1], [2]]),
+        actions=np.array([1, 0, 1]),
+        rewards=np.array([1.0, 0.0, 2.0], np.float32),
+        next_obs=np.array([[1], [2], [0]]),
+        terminated=np.array([False, False, True]),
+    )
+    # targets: 1 + 0.9*max(10,4) = 10; 0 + 0.9*max(-2,6) = 5.4; terminal: 2
+    # q(s,a):  1, 2, -1 -> errors 9, 3.4, 3 -> Huber: 8.5, 2.9, 2.5 -> mean 4.6333
+    stats = agent.update(batch)
+    assert abs(float(stats.loss) - np.mean([8.5, 2.9, 2.5])) < 1e-5
+    assert abs(float(stats.mean_q) - (1 + 2 - 1) / 3) < 1e-6
+    # Adam moves each used Q-value towards its target by about the learning rate
+    new = agent.online.table.detach()
+    assert new[0, 1] > 1.0 and new[1, 0] > 2.0 and new[2, 1] > -1.0
+    assert new[0, 0] == 0.0  # untouched entries stay
+
+
+def test_sync_target_and_epsilon_greedy():
+    agent = make_agent()
+    agent.sync_target()
+    assert torch.equal(agent.target.table, agent.online.table)
+    rng = np.random.default_rng(0)
+    assert all(agent.act(np.array([1]), 0.0, rng) == 1 for _ in range(20))  # argmax of [2, 5]
+    actions = {agent.act(np.array([1]), 1.0, rng) for _ in range(50)}
+    assert actions == {0, 1}
+
+
+def test_state_dict_round_trip():
+    a, b = make_agent(), make_agent()
+    a.update(Batch(np.array([[0]]), np.array([0]), np.array([1.0], np.float32), np.array([[1]]), np.array([False])))
+    b.load_state_dict(a.state_dict())
+    assert torch.equal(a.online.table, b.online.table)
+    assert a.optimizer.state_dict()["state"].keys() == b.optimizer.state_dict()["state"].keys()

@@ -1,0 +1,77 @@
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from dqn_core import checkpoint as ck
+
+
+def write(root, step, replay=True):
+    arrays = {"obs": np.arange(10, dtype=np.uint8)}
+    if replay:
+        arrays["replay/frames"] = np.full((5, 3), step % 251, np.uint8)
+    return ck.write_checkpoint(root / f"step-{step:010d}", step, {"model": {"w": torch.full((3,), float(step))}},
+                               arrays, {"step": step})
+
+
+def test_round_trip_without_pickle(tmp_path):
+    c = write(tmp_path, 100)
+    v = ck.verify(c.path)
+    assert v.step == 100 and v.has_replay
+    assert torch.equal(ck.load_torch(v, "model")["w"], torch.full((3,), 100.0))
+    assert torch.load(c.path / "model.pt", weights_only=True)["w"].shape == (3,)
+    np.testing.assert_array_equal(ck.load_array(v, "replay/frames"), np.full((5, 3), 100, np.uint8))
+    assert ck.load_state(v) == {"step": 100}
+    manifest = json.loads((c.path / "manifest.json").read_text())
+    assert set(manifest["files"]) == {"model.pt", "obs.npy", "replay/frames.npy", "state.json"}
+
+
+def test_corrupt_or_uncommitted_newest_is_skipped(tmp_path, caplog):
+    write(tmp_path, 100)
+    newest = write(tmp_path, 200)
+    raw = bytearray((newest.path / "model.pt").read_bytes())
+    raw[-1] ^= 0xFF  # flip bits
+    (newest.path / "model.pt").write_bytes(bytes(raw))
+    (tmp_path / "step-0000000300").mkdir()  # a folder with no manifest: never committed
+    (tmp_path / ".tmp-step-0000000400-1").mkdir()  # a write in progress
+    got = ck.latest_verified(tmp_path, need_replay=True)
+    assert got is not None and got.step == 100
+    assert "fails its sha256 check" in caplog.text and "no manifest" in caplog.text
+    with pytest.raises(ck.CheckpointError):
+        ck.verify(newest.path)
+    ck.clean_temporaries(tmp_path)
+    assert not (tmp_path / ".tmp-step-0000000400-1").exists()
+
+
+def test_truncated_file_is_caught_without_hashing(tmp_path):
+    c = write(tmp_path, 100)
+    path = c.path / "replay" / "frames.npy"
+    path.write_bytes(path.read_bytes()[:-3])
+    with pytest.raises(ck.CheckpointError, match="bytes"):
+        ck.verify(c.path, deep=False)
+
+
+def test_prune_keeps_weights_everywhere_and_replay_in_newest(tmp_path):
+    for step in (100, 200, 300):
+        write(tmp_path, step)
+    ck.prune_replays(tmp_path, keep_last=1)
+    dirs = ck.committed_dirs(tmp_path)
+    assert [ck.verify(d).has_replay for d in dirs] == [True, False, False]
+    assert all((d / "model.pt").exists() for d in dirs)
+    assert not (dirs[-1] / "replay").exists()
+    assert ck.latest_verified(tmp_path, need_replay=False).step == 300
+
+
+def test_failed_write_leaves_previous_checkpoint_and_no_folder(tmp_path):
+    write(tmp_path, 100)
+
+    class Boom:
+        def __reduce__(self):
+            raise OSError(28, "No space left on device")
+
+    with pytest.raises(OSError):
+        ck.write_checkpoint(tmp_path / "step-0000000200", 200, {"model": {"w": Boom()}}, {}, {})
+    assert [d.name for d in ck.committed_dirs(tmp_path)] == ["step-0000000100"]
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".tmp-")]
+    assert ck.latest_verified(tmp_path, need_replay=True).step == 100

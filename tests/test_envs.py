@@ -1,0 +1,80 @@
+import numpy as np
+import pytest
+
+from dqn_core.envs import BreakoutEnv, CartPoleEnv, make_env
+
+
+def rollout(env, actions):
+    out = []
+    for a in actions:
+        r = env.step(a)
+        out.append((r.obs.copy(), r.reward, r.life_lost, r.game_over))
+        if r.game_over or r.truncated:
+            env.reset()
+    return out
+
+
+@pytest.mark.parametrize("observation", ["image", "ram", "cartpole"])
+def test_restored_state_steps_exactly_like_the_original(observation):
+    env = make_env(observation, seed=7)
+    env.reset()
+    rng = np.random.default_rng(1)
+    rollout(env, rng.integers(env.num_actions, size=150))
+    state = env.get_state()
+    actions = rng.integers(env.num_actions, size=250)
+    original = rollout(env, actions)
+    fresh = make_env(observation, seed=7)
+    fresh.reset()
+    fresh.set_state(state)
+    restored = rollout(fresh, actions)
+    for (o1, r1, l1, g1), (o2, r2, l2, g2) in zip(original, restored, strict=True):
+        np.testing.assert_array_equal(o1, o2)
+        assert (r1, l1, g1) == (r2, l2, g2)
+
+
+def test_image_observation_and_actions():
+    env = BreakoutEnv("image", seed=0)
+    obs = env.reset()
+    assert obs.shape == (4, 84, 84) and obs.dtype == np.uint8
+    assert env.num_actions == 4
+    assert env.ale.getAvailableModes is not None
+
+
+def test_ram_agent_has_no_fire_and_fire_is_pressed_after_each_lost_life():
+    env = BreakoutEnv("ram", seed=0)
+    obs = env.reset()
+    assert obs.shape == (128,) and env.num_actions == 3
+    lives_lost, games, rewards = 0, 0, []
+    for _ in range(3000):  # NOOP only: without the forced FIRE no ball would ever be served again
+        r = env.step(0)
+        rewards.append(r.reward)
+        lives_lost += r.life_lost
+        if r.game_over:
+            games += 1
+            break
+    assert games == 1 and lives_lost == 5  # every life was served and lost
+
+
+def test_life_loss_ends_a_training_episode_but_not_the_game():
+    env = BreakoutEnv("image", seed=3)
+    env.reset()
+    first_loss = None
+    for t in range(5000):
+        r = env.step(0 if t % 50 else 1)  # FIRE now and then to serve
+        if r.life_lost and first_loss is None:
+            first_loss = r
+            assert not r.game_over
+        if r.game_over:
+            assert r.life_lost
+            break
+    assert first_loss is not None
+
+
+def test_unclipped_rewards_and_truncation():
+    env = BreakoutEnv("ram", seed=0, max_episode_steps=50)
+    env.reset()
+    results = [env.step(i % 3) for i in range(50)]
+    assert results[-1].truncated and not any(r.truncated for r in results[:-1])
+    cart = CartPoleEnv(seed=0)
+    cart.reset()
+    assert cart.step(0).reward == 1.0

@@ -1,0 +1,91 @@
+import numpy as np
+import pytest
+
+from dqn_core.replay import ReplayBuffer
+
+
+def fill(rb: ReplayBuffer, games: list[int], start_value: int = 1, truncate_last: bool = False) -> int:
+    """Games of the given lengths; frame value = a running counter (so stacks are checkable)."""
+    v = start_value
+    for g, length in enumerate(games):
+        for t in range(length):
+            end = t == length - 1
+            truncated = end and truncate_last and g == len(games) - 1
+            rb.add(np.full(rb.frames.shape[1:], v), action=v % 4, reward=float(v), terminated=end and not truncated,
+                   truncated=truncated, first=t == 0)
+            v += 1
+        rb.add_last(np.full(rb.frames.shape[1:], v))
+        v += 1
+        rb.check_valid()
+    return v
+
+
+def reference_stack(rb: ReplayBuffer, i: int) -> np.ndarray:
+    """Slow, obvious stacking: walk back from slot i, stop at the game's first slot."""
+    out = np.zeros((rb.stack, *rb.frames.shape[1:]), rb.frames.dtype)
+    j = i
+    for k in range(rb.stack - 1, -1, -1):
+        out[k] = rb.frames[j % rb.capacity]
+        if rb.first[j % rb.capacity]:
+            break
+        j -= 1
+    return out
+
+
+def test_stacks_zero_frames_of_earlier_games_and_match_reference():
+    rb = ReplayBuffer(50, (2, 2), 4, np.dtype(np.uint8))
+    fill(rb, [2, 5, 1, 7])
+    idx = np.arange(rb.size)
+    fast = rb.stacked(idx)
+    for i in idx:
+        np.testing.assert_array_equal(fast[i], reference_stack(rb, int(i)))
+    # slot 3 is the first of the second game (slots 0,1 game 1; 2 its last frame)
+    assert rb.first[3]
+    np.testing.assert_array_equal(fast[3][:, 0, 0], [0, 0, 0, 4])
+    np.testing.assert_array_equal(fast[5][:, 0, 0], [0, 4, 5, 6])
+
+
+def test_valid_transitions_never_start_on_a_last_frame_or_the_newest_slot():
+    rb = ReplayBuffer(20, (1,), 4, np.dtype(np.uint8))
+    fill(rb, [3, 3, 3, 3, 3, 3])  # 24 slots: wraps
+    assert rb.size == rb.capacity
+    mask = rb.valid_mask(np.arange(rb.capacity))
+    assert not mask[rb.last].any()
+    assert not mask[(rb.cursor - 1) % rb.capacity]
+    # the oldest slots' history has been overwritten by the newest frames
+    assert not mask[[rb.cursor, (rb.cursor + 1) % 20, (rb.cursor + 2) % 20]].any()
+    rng = np.random.default_rng(0)
+    idx = rb.sample_indices(500, rng)
+    assert mask[idx].all()
+    assert set(np.flatnonzero(mask)) == set(idx.tolist())
+
+
+def test_next_obs_is_the_following_frame_and_flags_stay_apart():
+    rb = ReplayBuffer(30, (1,), 2, np.dtype(np.uint8))
+    fill(rb, [3, 2], truncate_last=True)
+    batch = rb.batch_at(np.array([0, 2, 5]))  # first step, terminal step, truncated step
+    np.testing.assert_array_equal(batch.obs[:, :, 0], [[0, 1], [2, 3], [5, 6]])
+    np.testing.assert_array_equal(batch.next_obs[:, :, 0], [[1, 2], [3, 4], [6, 7]])
+    np.testing.assert_array_equal(batch.terminated, [False, True, False])
+    assert rb.truncated[5] and not rb.terminated[5]
+    np.testing.assert_array_equal(batch.rewards, [1, 3, 6])
+
+
+def test_state_round_trip_and_invariant_check_catches_corruption():
+    rb = ReplayBuffer(40, (3,), 4, np.dtype(np.uint8))
+    fill(rb, [5, 9, 4, 30])
+    other = ReplayBuffer(40, (3,), 4, np.dtype(np.uint8))
+    other.load_state_dict({k: v.copy() for k, v in rb.state_dict().items()})
+    idx = np.arange(40)
+    np.testing.assert_array_equal(other.stacked(idx), rb.stacked(idx))
+    assert (other.cursor, other.size) == (rb.cursor, rb.size)
+    other.last[other.first.argmax()] = True  # a game start marked as a last frame
+    with pytest.raises(AssertionError):
+        other.check_valid()
+
+
+def test_image_transition_costs_about_one_frame():
+    rb = ReplayBuffer(1000, (84, 84), 4, np.dtype(np.uint8))
+    per_slot = rb.nbytes / rb.capacity
+    assert per_slot <= 7.2 * 1024
+    assert per_slot >= 84 * 84

@@ -1,0 +1,90 @@
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from jobs.catalogue import SpecError, known_experiments, load_experiment
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_paper_experiments_hold_the_paper_numbers():
+    image = load_experiment("image-50k-buffer")
+    assert image.env.observation == "image" and image.replay.capacity == 50_000
+    assert image.replay.batch_size == 32 and image.schedule.train_every == 4
+    assert image.schedule.target_update_every == 10_000 and image.schedule.learning_starts == 50_000
+    assert image.schedule.total_steps == 13_500_000
+    assert (image.agent.epsilon_start, image.agent.epsilon_end) == (0.9, 0.1)
+    assert image.agent.epsilon_decay_steps == 1_000_000
+    ram = load_experiment("ram-50k-buffer")
+    assert ram.env.observation == "ram" and ram.agent.mlp_hidden_sizes == (256, 256, 128)
+    assert load_experiment("image-1m-buffer").replay.capacity == 1_000_000
+    assert {"smoke-image", "smoke-ram"} <= set(known_experiments())
+
+
+def test_overrides_are_validated_like_the_file_and_seed_applies():
+    spec = load_experiment("ram-50k-buffer", seed=3, overrides=["schedule.total_steps=2000000",
+                                                                "replay.capacity=100000"])
+    assert (spec.seed, spec.schedule.total_steps, spec.replay.capacity) == (3, 2_000_000, 100_000)
+    with pytest.raises(Exception):  # frozen
+        spec.seed = 4  # type: ignore[misc]
+
+
+@pytest.mark.parametrize(
+    ("overrides", "expected"),
+    [
+        (["replay.capacity=-5"], "replay.capacity: Input should be greater than 0"),
+        (["replay.capcity=5"], "replay.capcity: unknown field; allowed here: capacity, batch_size"),
+        (["bogus.x=1"], "bogus: unknown field; allowed here: name, seed, env"),
+        (["replay.batch_size=64", "replay.capacity=32"], "replay.batch_size (64) must be at most replay.capacity"),
+        (["schedule.learning_starts=200", "schedule.total_steps=100"], "schedule.learning_starts (200) must be at most"),
+        (["env.observation=rgb"], "env.observation: Input should be 'image', 'ram' or 'cartpole'"),
+        (["schedule.train_every=often"], "schedule.train_every: Input should be a valid integer"),
+        (["capacity"], "is not of the form dotted.path=value"),
+    ],
+)
+def test_bad_specs_name_the_field(overrides, expected):
+    with pytest.raises(SpecError) as e:
+        load_experiment("smoke-ram", overrides=overrides)
+    assert expected in str(e.value)
+
+
+def test_unknown_experiment_lists_the_known_ones():
+    with pytest.raises(SpecError, match="known experiments: .*image-50k-buffer.*ram-50k-buffer"):
+        load_experiment("image-50k")
+
+
+def _submit(tmp_path: Path, *args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "jobs", "submit", "--runs", str(tmp_path / "runs"), *args],
+                          capture_output=True, text=True, cwd=ROOT, timeout=120)
+
+
+@pytest.mark.parametrize(
+    "args",
+    [
+        ["--exp", "no-such-exp"],
+        ["--exp", "smoke-ram", "--overrides", "replay.capacity=-1"],
+        ["--exp", "smoke-ram", "--overrides", "replay.batch_size=4096"],
+        ["--exp", "smoke-ram", "--seed", "minus-one"],
+        ["--exp", "smoke-ram", "--seeds", "4-x"],
+        ["--exp", "smoke-ram", "--cluster", "moon"],
+    ],
+)
+def test_cli_bad_input_one_message_nonzero_nothing_written(tmp_path, args):
+    out = _submit(tmp_path, *args, "--cluster", "local") if "--cluster" not in args else _submit(tmp_path, *args)
+    assert out.returncode == 2
+    assert "Traceback" not in out.stderr
+    assert out.stderr.startswith("error: ")
+    assert not (tmp_path / "runs").exists()
+
+
+def test_cli_refuses_a_different_spec_in_an_existing_run_folder(tmp_path):
+    run = tmp_path / "runs" / "smoke-ram" / "seed-0"
+    run.mkdir(parents=True)
+    spec = load_experiment("smoke-ram").model_dump(mode="json")
+    (run / "spec.json").write_text(json.dumps(spec))
+    out = _submit(tmp_path, "--exp", "smoke-ram", "--cluster", "local", "--overrides", "replay.capacity=3000")
+    assert out.returncode == 2 and "differs in: replay.capacity" in out.stderr
+    assert sorted(p.name for p in run.iterdir()) == ["spec.json"]

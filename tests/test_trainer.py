@@ -1,0 +1,80 @@
+"""Resume: a run stopped (or killed) and resumed ends with the same weights as one that was not."""
+
+import json
+
+import pytest
+import torch
+
+from dqn_core.run_folder import RunFolder
+from dqn_core.trainer import train
+from tests.conftest import small_spec
+
+
+def weights(run: RunFolder, step: int) -> dict[str, torch.Tensor]:
+    return torch.load(run.checkpoint_dir(step) / "model.pt", weights_only=True)
+
+
+def stop_after(n_calls: int):
+    calls = {"n": 0}
+
+    def should_stop() -> bool:
+        calls["n"] += 1
+        return calls["n"] == n_calls
+
+    return should_stop
+
+
+@pytest.mark.parametrize("name", ["smoke-ram", "smoke-image"])
+def test_interrupted_and_resumed_equals_uninterrupted(tmp_path, name):
+    spec = small_spec(name, schedule__total_steps=1_200, schedule__learning_starts=300,
+                      checkpoint__dense_every_steps=400, checkpoint__dense_until_steps=1_200,
+                      checkpoint__sparse_every_steps=400, schedule__target_update_every=200)
+    straight = RunFolder.of(tmp_path / "a", spec.name, 0)
+    assert train(spec, straight).status == "finished"
+    resumed = RunFolder.of(tmp_path / "b", spec.name, 0)
+    first = train(spec, resumed, should_stop=stop_after(555))  # mid-interval, after updates began
+    assert (first.status, first.step) == ("stopped", 555)
+    second = train(spec, resumed, should_stop=stop_after(300))  # resumes at 555, stops at 855
+    assert (second.status, second.step) == ("stopped", 855)
+    assert train(spec, resumed).status == "finished"
+    a, b = weights(straight, 1_200), weights(resumed, 1_200)
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    # metrics show each step once, as in the uninterrupted run
+    rows = [json.loads(x) for x in resumed.metrics_jsonl.read_text().splitlines()]
+    ref = [json.loads(x) for x in straight.metrics_jsonl.read_text().splitlines()]
+    assert [(r["kind"], r["step"]) for r in rows] == [(r["kind"], r["step"]) for r in ref]
+
+
+def test_resume_continues_from_the_checkpoint_step_and_a_finished_run_says_so(tmp_path, caplog):
+    spec = small_spec("smoke-ram", schedule__total_steps=900, schedule__learning_starts=100,
+                      checkpoint__dense_every_steps=300, checkpoint__dense_until_steps=900,
+                      checkpoint__keep_replay_last=2)
+    run = RunFolder.of(tmp_path, spec.name, 0)
+    train(spec, run, should_stop=stop_after(400))
+    # simulate a hard kill after step 400: the checkpoint at 400 is lost, 300 stays
+    import shutil
+
+    shutil.rmtree(run.checkpoint_dir(400))
+    caplog.clear()
+    assert train(spec, run).step == 900
+    assert "resumed from step-0000000300 at step 300" in caplog.text
+    state = json.loads((run.checkpoint_dir(900) / "state.json").read_text())
+    counters = state["counters"]
+    assert counters["step"] == 900 and counters["updates"] == (900 - 100) // 4 + 1
+    assert counters["lives_lost"] >= counters["games"] >= 1
+    assert train(spec, run).status == "already_finished"
+
+
+def test_run_folder_layout(tmp_path):
+    spec = small_spec("smoke-ram")
+    run = RunFolder.of(tmp_path, spec.name, spec.seed)
+    train(spec, run)
+    names = sorted(p.name for p in run.checkpoints.iterdir())
+    assert names == ["step-0000001000", "step-0000002000", "step-0000003000"]
+    newest = run.checkpoint_dir(3000)
+    files = json.loads((newest / "manifest.json").read_text())["files"]
+    assert {"model.pt", "target.pt", "optimizer.pt", "torch_rng.pt", "state.json", "replay/frames.npy"} <= set(files)
+    assert not (run.checkpoint_dir(1000) / "replay").exists()  # replay only in the newest
+    assert list(run.tensorboard.glob("events.out.tfevents.*"))
+    kinds = {json.loads(x)["kind"] for x in run.metrics_jsonl.read_text().splitlines()}
+    assert kinds == {"life", "game", "train"}
