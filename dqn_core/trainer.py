@@ -103,12 +103,12 @@ def build(spec: ExperimentSpec, device: torch.device) -> Pieces:
 def train(
     spec: ExperimentSpec,
     run: RunFolder,
-    should_stop: Callable[[], bool] = lambda: False,
+    should_stop: Callable[[int], bool] = lambda step: False,
     progress_bar: bool | None = None,
 ) -> TrainOutcome:
-    """Train ``spec`` in ``run`` until ``schedule.total_steps`` or until ``should_stop()``
-    turns true (then a full checkpoint is written first). Resumes from the newest verified
-    checkpoint that holds a replay."""
+    """Train ``spec`` in ``run`` until ``schedule.total_steps`` or until ``should_stop(step)``
+    turns true after a step (then a full checkpoint is written first). Resumes from the newest
+    verified checkpoint that holds a replay."""
     configure_torch(spec)
     device = pick_device(spec.agent.device)
     sch, ck = spec.schedule, spec.checkpoint
@@ -208,7 +208,7 @@ def train(
                 window_t, window_step = now, c.step
 
             # checkpoint
-            stop = should_stop()
+            stop = should_stop(c.step)
             if stop or is_checkpoint_step(
                 c.step, sch.total_steps, ck.dense_every_steps, ck.dense_until_steps, ck.sparse_every_steps
             ):

@@ -25,6 +25,10 @@ from jobs.spec import ExperimentSpec
 log = logging.getLogger("jobs.job")
 
 
+class InjectedFault(RuntimeError):
+    """The crash that ``spec.fault`` asked for."""
+
+
 class RunFailed(RuntimeError):
     """The run gave up: it crashed more often than ``resources.max_failures`` allows."""
 
@@ -45,8 +49,16 @@ class TrainingJob:
         warned = threading.Event()
         forward = _intercept_warning_signal(warned)
         log.info("attempt %d of %s seed %d (job %s) in %s", attempt, spec.name, spec.seed, job_id, run.root)
+        crashes_before = ledger.summarize(ledger.read(run.ledger)).crashes
+
+        def should_stop(step: int) -> bool:
+            fault = spec.fault
+            if step == fault.crash_at_step and crashes_before < fault.crash_attempts:
+                raise InjectedFault(f"injected crash at step {step} (fault.crash_at_step)")
+            return warned.is_set()
+
         try:
-            outcome = train(spec, run, should_stop=warned.is_set)
+            outcome = train(spec, run, should_stop=should_stop)
         except Exception as e:
             step = _newest_step(run)
             ledger.end_attempt(run.ledger, attempt, "crash", step, f"{type(e).__name__}: {e}")

@@ -93,6 +93,17 @@ class ResourcesSpec(_Frozen):
     max_timeouts: int = Field(100, ge=0, description="Timeout requeues allowed.")
 
 
+class FaultSpec(_Frozen):
+    """Injected faults, to prove recovery (tests and drills); off by default."""
+
+    crash_at_step: int | None = Field(
+        None, gt=0, description="Raise an error right after this agent step (None: never)."
+    )
+    crash_attempts: int = Field(
+        1, ge=0, description="How many attempts crash there; more than resources.max_failures never recovers."
+    )
+
+
 class ExperimentSpec(_Frozen):
     name: str = Field(description="Experiment name (the file name in jobs/experiments/).")
     seed: int = Field(0, ge=0, description="Seeds the env, exploration, sampling and weights.")
@@ -102,6 +113,7 @@ class ExperimentSpec(_Frozen):
     schedule: ScheduleSpec = Field(default_factory=ScheduleSpec)
     checkpoint: CheckpointSpec = Field(default_factory=CheckpointSpec)
     resources: ResourcesSpec = Field(default_factory=ResourcesSpec)
+    fault: FaultSpec = Field(default_factory=FaultSpec)
 
     @model_validator(mode="after")
     def _consistent(self) -> ExperimentSpec:

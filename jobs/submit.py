@@ -75,9 +75,7 @@ def _diff(a: Any, b: Any, prefix: str = "") -> Iterator[str]:
 def make_executor(spec: ExperimentSpec, cluster: str, folder: Path) -> submitit.Executor:
     """Map ``spec.resources`` onto submitit's parameters for ``cluster``."""
     r = spec.resources
-    executor = submitit.AutoExecutor(folder=folder, cluster=cluster, )
-    if cluster == "slurm":
-        executor.update_parameters(slurm_max_num_timeout=r.max_timeouts)
+    executor = submitit.AutoExecutor(folder=folder, cluster=cluster, slurm_max_num_timeout=r.max_timeouts)
     params: dict[str, Any] = {
         "name": f"{spec.name}",
         "timeout_min": r.time_limit_min,
@@ -87,7 +85,8 @@ def make_executor(spec: ExperimentSpec, cluster: str, folder: Path) -> submitit.
         "nodes": 1,
     }
     if cluster == "slurm":
-        params["gpus_per_node"] = r.gpus
+        if r.gpus:
+            params["gpus_per_node"] = r.gpus
         params["slurm_signal_delay_s"] = r.warning_lead_s
         if r.partition:
             params["slurm_partition"] = r.partition

@@ -17,7 +17,7 @@ def weights(run: RunFolder, step: int) -> dict[str, torch.Tensor]:
 def stop_after(n_calls: int):
     calls = {"n": 0}
 
-    def should_stop() -> bool:
+    def should_stop(step: int) -> bool:
         calls["n"] += 1
         return calls["n"] == n_calls
 
