@@ -82,13 +82,20 @@ def _refuse_if_running(specs: list, runs_root: Path) -> None:
 
 
 def _wait(submitted: list) -> int:
+    """Block until every job ends; 0 when all finished, 1 otherwise (the cause is printed)."""
+    import logging
+
+    # without an accounting database submitit warns on every poll; the run folder is our truth
+    logging.getLogger("submitit").setLevel(logging.ERROR)
     status = 0
     for s in submitted:
         try:
             result = s.job.result()
             print(f"{s.spec.name} seed {s.spec.seed}: {result}")
         except Exception as e:  # the job's own error, already in its log
-            print(f"{s.spec.name} seed {s.spec.seed}: job failed: {str(e).strip().splitlines()[-1]}", file=sys.stderr)
+            lines = [ln.strip() for ln in str(e).splitlines() if ln.strip()]
+            cause = next((ln for ln in reversed(lines) if "RunFailed:" in ln), lines[-1] if lines else repr(e))
+            print(f"{s.spec.name} seed {s.spec.seed}: job failed: {cause}", file=sys.stderr)
             print(f"  log: {s.job.paths.stderr}", file=sys.stderr)
             status = 1
     return status

@@ -61,15 +61,16 @@ class TrainingJob:
             outcome = train(spec, run, should_stop=should_stop)
         except Exception as e:
             step = _newest_step(run)
-            ledger.end_attempt(run.ledger, attempt, "crash", step, f"{type(e).__name__}: {e}")
+            error = f"{type(e).__name__}: {e}"
+            ledger.end_attempt(run.ledger, attempt, "crash", step, error)
             crashes = ledger.summarize(ledger.read(run.ledger)).crashes
             log.error("attempt %d crashed at checkpoint step %s:\n%s", attempt, step, traceback.format_exc())
             if crashes <= spec.resources.max_failures and env.activated():
                 log.info("crash %d of %d allowed: requeueing", crashes, spec.resources.max_failures)
                 env._requeue(0)  # SLURM: scontrol requeue; local: exit code 144 reruns the job
                 sys.exit(-1)
-            ledger.end_attempt(run.ledger, attempt, "failed", step, f"gave up after {crashes} crashes")
-            raise RunFailed(f"{spec.name} seed {spec.seed} failed after {crashes} crashes: {e}") from e
+            ledger.end_attempt(run.ledger, attempt, "failed", step, f"gave up after {crashes} crashes; last: {error}")
+            raise RunFailed(f"{spec.name} seed {spec.seed} failed after {crashes} crashes; last: {error}") from e
         if outcome.status == "stopped":
             elapsed_s = time.monotonic() - started_s
             limit_s = spec.resources.time_limit_min * 60

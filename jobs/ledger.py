@@ -51,9 +51,10 @@ class Summary:
 
 def summarize(records: list[dict[str, Any]]) -> Summary:
     starts = [r for r in records if r.get("event") == "start"]
-    ends = {r["attempt"]: r for r in records if r.get("event") == "end"}
+    end_records = [r for r in records if r.get("event") == "end"]
+    ends = {r["attempt"] for r in end_records}
     by_cause: dict[str, int] = {}
-    for r in ends.values():
+    for r in end_records:
         by_cause[r["cause"]] = by_cause.get(r["cause"], 0) + 1
     lost = sum(1 for s in starts[:-1] if s["attempt"] not in ends)
     return Summary(len(starts), by_cause, lost, records[-1] if records else None)

@@ -1,0 +1,45 @@
+"""Learning is proven by learning: the same agent and trainer solve CartPole-v1."""
+
+import numpy as np
+import pytest
+import torch
+
+from dqn_core import checkpoint as ck
+from dqn_core.envs import CartPoleEnv
+from dqn_core.run_folder import RunFolder
+from dqn_core.trainer import build_network, train
+from jobs.catalogue import load_experiment
+
+pytestmark = pytest.mark.slow
+
+
+def greedy_returns(net: torch.nn.Module, games: int, seed: int) -> list[float]:
+    env = CartPoleEnv(seed=seed)
+    returns = []
+    for _ in range(games):
+        obs, total, done = env.reset(), 0.0, False
+        while not done:
+            with torch.no_grad():
+                action = int(net(torch.as_tensor(obs[None])).argmax())
+            r = env.step(action)
+            total += r.reward
+            obs, done = r.obs, r.game_over or r.truncated
+        returns.append(total)
+    return returns
+
+
+def test_dqn_solves_cartpole(tmp_path):
+    spec = load_experiment("cartpole")
+    run = RunFolder.of(tmp_path, spec.name, spec.seed)
+    assert train(spec, run).status == "finished"
+    means = {}
+    for d in sorted(ck.committed_dirs(run.checkpoints), key=lambda p: p.name):
+        c = ck.verify(d)
+        net = build_network(spec, 2, (4,))
+        net.load_state_dict(ck.load_torch(c, "model"))
+        means[c.step] = float(np.mean(greedy_returns(net, 20, seed=10_000)))
+    torch.manual_seed(spec.seed)
+    untrained = float(np.mean(greedy_returns(build_network(spec, 2, (4,)), 20, seed=10_000)))
+    print(f"mean greedy return: untrained {untrained}, by checkpoint step {means}")
+    assert untrained < 100  # it did not start out solved ...
+    assert max(means.values()) >= 195, means  # ... and a checkpoint of the run solves it (20 greedy games)

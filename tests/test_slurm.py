@@ -1,0 +1,105 @@
+"""Against the real one-node SLURM of `make slurm-up` (CI starts it): pre-emption warnings,
+node-failure requeues, crash retries and their caps, through `make submit CLUSTER=slurm`."""
+
+import json
+import os
+import shutil
+import subprocess
+
+import pytest
+
+from dqn_core.run_folder import RunFolder
+from dqn_core.trainer import train
+from jobs.catalogue import load_experiment, parse_overrides
+from tests.helpers import final_weights, ledger, make, progress_step, same_weights, wait_for
+
+
+def _slurm_up() -> bool:
+    if shutil.which("sinfo") is None:
+        return False
+    out = subprocess.run(["sinfo", "-h", "-o", "%T"], capture_output=True, text=True)
+    return out.returncode == 0 and any(s in out.stdout for s in ("idle", "mixed", "alloc"))
+
+
+if not _slurm_up():
+    if os.environ.get("REQUIRE_SLURM") == "1":
+        raise RuntimeError("REQUIRE_SLURM=1 but no SLURM cluster answers: run `make slurm-up`")
+    pytest.skip("no SLURM here (make slurm-up starts one)", allow_module_level=True)
+
+pytestmark = [pytest.mark.slurm, pytest.mark.slow]
+
+LONG = ("schedule.total_steps=12000 checkpoint.dense_every_steps=2000 checkpoint.dense_until_steps=12000 "
+        "checkpoint.sparse_every_steps=2000 schedule.log_every_steps=100")
+
+
+def submit(runs, overrides: str = "", wait: bool = False):
+    args = ["submit", "EXP=smoke-ram", "CLUSTER=slurm", f"RUNS={runs}", f"OVERRIDES={overrides}"]
+    out = make(*args, *(["WAIT=1"] if wait else []), timeout=600)
+    assert "Traceback" not in out.stdout, out.stdout
+    return out
+
+
+def job_id(run) -> str:
+    return json.loads((run / "job.json").read_text())["job_id"]
+
+
+def ends(run) -> list[str]:
+    return [r["cause"] for r in ledger(run) if r["event"] == "end"]
+
+
+def test_smoke_job_finishes_on_slurm(tmp_path):
+    out = submit(tmp_path / "runs", wait=True)
+    assert out.returncode == 0 and "smoke-ram seed 0: finished" in out.stdout
+    assert ends(tmp_path / "runs" / "smoke-ram" / "seed-0") == ["finished"]
+
+
+def test_two_preemption_warnings_lose_nothing_and_change_nothing(tmp_path):
+    runs = tmp_path / "runs"
+    run = runs / "smoke-ram" / "seed-0"
+    submit(runs, LONG)
+    for n, at_step in enumerate((2500, 6500), start=1):
+        wait_for(lambda s=at_step: progress_step(run) >= s, 240, f"step {at_step}")
+        subprocess.run(["scancel", "--signal=USR2", job_id(run)], check=True)
+        wait_for(lambda n=n: ends(run).count("preempted") == n, 60, f"pre-emption {n} in the ledger")
+    wait_for(lambda: ends(run)[-1:] == ["finished"], 400, "the run to finish")
+    assert ends(run) == ["preempted", "preempted", "finished"]
+    steps = [r["step"] for r in ledger(run) if r["event"] == "end"]
+    assert steps[0] >= 2500 and steps[1] >= 6500  # each warning checkpointed where it stood
+    spec = load_experiment("smoke-ram", overrides=parse_overrides(LONG))
+    reference = RunFolder.of(tmp_path / "ref", spec.name, 0)
+    train(spec, reference)
+    assert same_weights(final_weights(reference.root, 12000), final_weights(run, 12000))
+    status = make("status", f"RUNS={runs}").stdout
+    assert "finished" in status and "preempted 2" in status
+
+
+def test_node_failure_requeue_resumes_from_the_checkpoint(tmp_path):
+    runs = tmp_path / "runs"
+    run = runs / "smoke-ram" / "seed-0"
+    submit(runs, LONG)
+    wait_for(lambda: progress_step(run) >= 4500, 240, "step 4500")
+    subprocess.run(["scontrol", "requeue", job_id(run)], check=True)  # no warning, like a lost node
+    wait_for(lambda: ends(run)[-1:] == ["finished"], 400, "the run to finish")
+    starts = [r for r in ledger(run) if r["event"] == "start"]
+    assert len(starts) == 2 and ends(run) == ["finished"]  # the first attempt never got to say goodbye
+    log = (run / "logs" / job_id(run) / f"{job_id(run)}_0_log.out").read_text()
+    resumed = [int(x.split("at step ")[1]) for x in log.splitlines() if "resumed from" in x]
+    assert len(resumed) == 1 and 4000 <= resumed[0] < 12000  # redone: only the steps since that checkpoint
+    assert "killed 1" in make("status", f"RUNS={runs}").stdout
+
+
+def test_a_job_that_always_crashes_stops_after_max_failures(tmp_path):
+    runs = tmp_path / "runs"
+    run = runs / "smoke-ram" / "seed-0"
+    out = submit(runs, "fault.crash_at_step=1200 fault.crash_attempts=99 resources.max_failures=1", wait=True)
+    assert out.returncode != 0 and "failed after 2 crashes" in out.stderr
+    assert ends(run) == ["crash", "crash", "failed"]
+    status = make("status", f"RUNS={runs}").stdout
+    assert "failed" in status and "injected crash at step 1200" in status
+
+
+def test_a_job_that_crashes_once_recovers(tmp_path):
+    runs = tmp_path / "runs"
+    out = submit(runs, "fault.crash_at_step=1200 fault.crash_attempts=1", wait=True)
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert ends(runs / "smoke-ram" / "seed-0") == ["crash", "finished"]
