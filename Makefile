@@ -56,3 +56,6 @@ test: venv
 
 lint: venv
 	$(VENV)/bin/ruff check .
+
+slurm-up:
+	@bash scripts/slurm-up.sh

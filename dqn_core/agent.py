@@ -43,7 +43,8 @@ class DQNAgent:
         self.num_actions = num_actions
         self.gamma = gamma
         self.max_grad_norm = max_grad_norm
-        self.optimizer = torch.optim.Adam(self.online.parameters(), lr=learning_rate, eps=adam_eps, foreach=True
+        self.optimizer = torch.optim.Adam(
+            self.online.parameters(), lr=learning_rate, eps=adam_eps, foreach=True
         )
 
     def act(self, obs: np.ndarray, epsilon: float, rng: np.random.Generator) -> int:

@@ -161,7 +161,9 @@ def verify(folder: Path, deep: bool = True) -> Checkpoint:
         if not path.is_file():
             raise CheckpointError(f"{folder}: {rel} is missing")
         if path.stat().st_size != meta["bytes"]:
-            raise CheckpointError(f"{folder}: {rel} has {path.stat().st_size} bytes, manifest says {meta['bytes']}")
+            raise CheckpointError(
+                f"{folder}: {rel} has {path.stat().st_size} bytes, manifest says {meta['bytes']}"
+            )
         if deep and _sha256(path) != meta["sha256"]:
             raise CheckpointError(f"{folder}: {rel} fails its sha256 check")
     return Checkpoint(folder, int(manifest["step"]), bool(manifest["has_replay"]), manifest)

@@ -31,9 +31,7 @@ class Batch:
 class ReplayBuffer:
     """Circular store of ``capacity`` slots; ``stack`` frames per observation (1 = no stacking)."""
 
-    def __init__(
-        self, capacity: int, frame_shape: tuple[int, ...], stack: int, dtype: np.dtype
-    ) -> None:
+    def __init__(self, capacity: int, frame_shape: tuple[int, ...], stack: int, dtype: np.dtype) -> None:
         if capacity <= stack:
             raise ValueError(f"capacity must exceed the stack size {stack}, got {capacity}")
         self.capacity = capacity
@@ -68,7 +66,7 @@ class ReplayBuffer:
         """Store the final frame of a game (a slot with no transition of its own)."""
         self._write(frame, 0, 0.0, False, False, False, last=True)
 
-    def _write(self, frame, action, reward, terminated, truncated, first, last) -> None:  # noqa: ANN001
+    def _write(self, frame, action, reward, terminated, truncated, first, last) -> None:
         i = self.cursor
         self.frames[i] = frame
         self.actions[i] = action

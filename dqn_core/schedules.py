@@ -3,9 +3,7 @@
 from __future__ import annotations
 
 
-def epsilon_at(
-    step: int, random_steps: int, start: float, end: float, decay_steps: int
-) -> float:
+def epsilon_at(step: int, random_steps: int, start: float, end: float, decay_steps: int) -> float:
     """1.0 (uniformly random) for ``random_steps``, then linear ``start`` -> ``end`` over
     ``decay_steps``, then ``end``: the paper's 50k random steps, 0.9 -> 0.1 over 1M."""
     if step < random_steps:
@@ -30,9 +28,7 @@ def is_checkpoint_step(
     return step % sparse_every == 0
 
 
-def checkpoint_steps(
-    total_steps: int, dense_every: int, dense_until: int, sparse_every: int
-) -> list[int]:
+def checkpoint_steps(total_steps: int, dense_every: int, dense_until: int, sparse_every: int) -> list[int]:
     """All checkpoint steps of a run, in order (for planning and status)."""
     steps = list(range(dense_every, min(dense_until, total_steps) + 1, dense_every))
     start = (dense_until // sparse_every + 1) * sparse_every

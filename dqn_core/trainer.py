@@ -80,7 +80,9 @@ def build_network(spec: ExperimentSpec, num_actions: int, obs_shape: tuple[int, 
     """The paper's network for the observation kind."""
     if spec.env.observation == "image":
         return NatureCNN(obs_shape[0], num_actions)
-    return Mlp(obs_shape[0], spec.agent.mlp_hidden_sizes, num_actions, unpack_bits=spec.env.observation == "ram")
+    return Mlp(
+        obs_shape[0], spec.agent.mlp_hidden_sizes, num_actions, unpack_bits=spec.env.observation == "ram"
+    )
 
 
 def build(spec: ExperimentSpec, device: torch.device) -> Pieces:
@@ -143,12 +145,17 @@ def train(
         while c.step < sch.total_steps:
             # act and step the environment
             epsilon = epsilon_at(
-                c.step, sch.learning_starts, spec.agent.epsilon_start, spec.agent.epsilon_end,
+                c.step,
+                sch.learning_starts,
+                spec.agent.epsilon_start,
+                spec.agent.epsilon_end,
                 spec.agent.epsilon_decay_steps,
             )
             action = agent.act(obs, epsilon, rng)
             result = env.step(action)
-            replay.add(env.newest_frame(obs), action, result.reward, result.life_lost, result.truncated, c.game_start)
+            replay.add(
+                env.newest_frame(obs), action, result.reward, result.life_lost, result.truncated, c.game_start
+            )
             c.step += 1
             c.life_return += result.reward
             c.game_return += result.reward
@@ -163,8 +170,12 @@ def train(
                 c.games += 1
                 recent_games.append(c.game_return)
                 metrics.write(
-                    "game", c.step, game_return=c.game_return, game_steps=c.game_steps,
-                    truncated=int(result.truncated), games=c.games,
+                    "game",
+                    c.step,
+                    game_return=c.game_return,
+                    game_steps=c.game_steps,
+                    truncated=int(result.truncated),
+                    games=c.games,
                 )
                 c.life_return = c.game_return = 0.0
                 c.game_steps = 0
@@ -191,8 +202,12 @@ def train(
                 steps_per_s = (c.step - window_step) / max(now - window_t, 1e-9)
                 c.train_wall_s = wall_at_start_s + (now - attempt_start_s)
                 row: dict[str, float | int] = {
-                    "epsilon": epsilon, "steps_per_s": steps_per_s, "updates": c.updates,
-                    "lives_lost": c.lives_lost, "games": c.games, "train_wall_s": c.train_wall_s,
+                    "epsilon": epsilon,
+                    "steps_per_s": steps_per_s,
+                    "updates": c.updates,
+                    "lives_lost": c.lives_lost,
+                    "games": c.games,
+                    "train_wall_s": c.train_wall_s,
                 }
                 if window_updates:
                     row["loss"] = float(loss_sum) / window_updates
@@ -224,8 +239,13 @@ def train(
         if bar is not None:
             bar.close()
     if outcome == "finished":
-        log.info("finished: %d steps, %d games, %d lives lost, %.0f s of training",
-                 c.step, c.games, c.lives_lost, c.train_wall_s)
+        log.info(
+            "finished: %d steps, %d games, %d lives lost, %.0f s of training",
+            c.step,
+            c.games,
+            c.lives_lost,
+            c.train_wall_s,
+        )
     return TrainOutcome(outcome, c.step)
 
 
@@ -303,8 +323,16 @@ def _report(bar: Any, spec: ExperimentSpec, c: Counters, row: dict[str, Any], st
     loss = f"{row['loss']:.4f}" if "loss" in row else "-"
     log.info(
         "step %d/%d (%.1f%%) eps %.3f loss %s games %d lives %d return100 %s | %.0f steps/s ETA %s",
-        c.step, total, 100 * c.step / total, row["epsilon"], loss, c.games, c.lives_lost, ret_s,
-        steps_per_s, _fmt_duration(eta_s),
+        c.step,
+        total,
+        100 * c.step / total,
+        row["epsilon"],
+        loss,
+        c.games,
+        c.lives_lost,
+        ret_s,
+        steps_per_s,
+        _fmt_duration(eta_s),
     )
 
 
@@ -320,6 +348,12 @@ def _progress_json(c: Counters, total: int, steps_per_s: float) -> str:
     import json
 
     return json.dumps(
-        {"step": c.step, "total_steps": total, "steps_per_s": steps_per_s, "time": time.time(),
-         "games": c.games, "lives_lost": c.lives_lost}
+        {
+            "step": c.step,
+            "total_steps": total,
+            "steps_per_s": steps_per_s,
+            "time": time.time(),
+            "games": c.games,
+            "lives_lost": c.lives_lost,
+        }
     )

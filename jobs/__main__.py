@@ -41,7 +41,11 @@ def cmd_submit(args: argparse.Namespace) -> int:
     if args.seeds:
         seeds: list[int | None] = list(parse_seeds(args.seeds))
     else:
-        seeds = [int(args.seed) if args.seed not in (None, "") else None] if args.seed is None or str(args.seed).isdigit() else []
+        seeds = (
+            [int(args.seed) if args.seed not in (None, "") else None]
+            if args.seed is None or str(args.seed).isdigit()
+            else []
+        )
         if not seeds:
             raise SpecError(f"SEED={args.seed!r}: expected a non-negative integer")
     specs = [load_experiment(args.exp, seed, overrides) for seed in seeds]
@@ -60,7 +64,9 @@ def cmd_submit(args: argparse.Namespace) -> int:
     for s in submitted:
         print(f"submitted {s.spec.name} seed {s.spec.seed} as {cluster} job {s.job.job_id}")
         print(f"  run folder: {s.run.root}")
-        print(f"  follow:     make logs EXP={s.spec.name} SEED={s.spec.seed}   (tail -f {s.job.paths.stdout})")
+        print(
+            f"  follow:     make logs EXP={s.spec.name} SEED={s.spec.seed}   (tail -f {s.job.paths.stdout})"
+        )
     if cluster == "debug" or args.wait:
         return _wait(submitted)
     return 0
@@ -94,7 +100,9 @@ def _wait(submitted: list) -> int:
             print(f"{s.spec.name} seed {s.spec.seed}: {result}")
         except Exception as e:  # the job's own error, already in its log
             lines = [ln.strip() for ln in str(e).splitlines() if ln.strip()]
-            cause = next((ln for ln in reversed(lines) if "RunFailed:" in ln), lines[-1] if lines else repr(e))
+            cause = next(
+                (ln for ln in reversed(lines) if "RunFailed:" in ln), lines[-1] if lines else repr(e)
+            )
             print(f"{s.spec.name} seed {s.spec.seed}: job failed: {cause}", file=sys.stderr)
             print(f"  log: {s.job.paths.stderr}", file=sys.stderr)
             status = 1
@@ -123,7 +131,9 @@ def _selected_runs(args: argparse.Namespace) -> list:
     if args.seed not in (None, ""):
         runs = [r for r in runs if r.root == RunFolder.of(args.runs, args.exp, int(args.seed)).root]
     if not runs:
-        raise SpecError(f"no run of {args.exp}{' seed ' + str(args.seed) if args.seed else ''} under {args.runs}")
+        raise SpecError(
+            f"no run of {args.exp}{' seed ' + str(args.seed) if args.seed else ''} under {args.runs}"
+        )
     return runs
 
 
@@ -173,8 +183,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--wait", action="store_true")
     p.add_argument("--runs", default="runs")
     p.set_defaults(fn=cmd_submit)
-    for name, fn, help_ in (("status", cmd_status, "one line per run"), ("logs", cmd_logs, "follow a run's log"),
-                            ("cancel", cmd_cancel, "cancel a run's job")):
+    for name, fn, help_ in (
+        ("status", cmd_status, "one line per run"),
+        ("logs", cmd_logs, "follow a run's log"),
+        ("cancel", cmd_cancel, "cancel a run's job"),
+    ):
         q = sub.add_parser(name, help=help_)
         q.add_argument("--runs", default="runs")
         q.add_argument("--exp", default=None)

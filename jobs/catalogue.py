@@ -61,7 +61,9 @@ def _apply_override(data: dict[str, Any], item: str) -> None:
     key, sep, raw = item.partition("=")
     key = key.strip()
     if not sep or not key:
-        raise SpecError(f"override {item!r} is not of the form dotted.path=value (e.g. replay.capacity=100000)")
+        raise SpecError(
+            f"override {item!r} is not of the form dotted.path=value (e.g. replay.capacity=100000)"
+        )
     parts = key.split(".")
     node = data
     for i, part in enumerate(parts[:-1]):

@@ -69,8 +69,12 @@ class TrainingJob:
                 log.info("crash %d of %d allowed: requeueing", crashes, spec.resources.max_failures)
                 env._requeue(0)  # SLURM: scontrol requeue; local: exit code 144 reruns the job
                 sys.exit(-1)
-            ledger.end_attempt(run.ledger, attempt, "failed", step, f"gave up after {crashes} crashes; last: {error}")
-            raise RunFailed(f"{spec.name} seed {spec.seed} failed after {crashes} crashes; last: {error}") from e
+            ledger.end_attempt(
+                run.ledger, attempt, "failed", step, f"gave up after {crashes} crashes; last: {error}"
+            )
+            raise RunFailed(
+                f"{spec.name} seed {spec.seed} failed after {crashes} crashes; last: {error}"
+            ) from e
         if outcome.status == "stopped":
             elapsed_s = time.monotonic() - started_s
             limit_s = spec.resources.time_limit_min * 60

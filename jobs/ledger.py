@@ -62,12 +62,30 @@ def summarize(records: list[dict[str, Any]]) -> Summary:
 
 def start_attempt(path: Path, job_id: str) -> int:
     attempt = summarize(read(path)).attempts + 1
-    _append(path, {"event": "start", "attempt": attempt, "job_id": job_id, "node": socket.gethostname(),
-                   "pid": os.getpid(), "time": time.time()})
+    _append(
+        path,
+        {
+            "event": "start",
+            "attempt": attempt,
+            "job_id": job_id,
+            "node": socket.gethostname(),
+            "pid": os.getpid(),
+            "time": time.time(),
+        },
+    )
     return attempt
 
 
 def end_attempt(path: Path, attempt: int, cause: str, step: int | None, error: str | None = None) -> None:
     assert cause in CAUSES, cause
-    _append(path, {"event": "end", "attempt": attempt, "cause": cause, "step": step, "error": error,
-                   "time": time.time()})
+    _append(
+        path,
+        {
+            "event": "end",
+            "attempt": attempt,
+            "cause": cause,
+            "step": step,
+            "error": error,
+            "time": time.time(),
+        },
+    )

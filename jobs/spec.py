@@ -68,8 +68,12 @@ class ScheduleSpec(_Frozen):
 
 class CheckpointSpec(_Frozen):
     dense_every_steps: int = Field(100_000, gt=0, description="Checkpoint interval early on (agent steps).")
-    dense_until_steps: int = Field(1_000_000, ge=0, description="Where the dense interval ends (agent steps).")
-    sparse_every_steps: int = Field(500_000, gt=0, description="Checkpoint interval afterwards (agent steps).")
+    dense_until_steps: int = Field(
+        1_000_000, ge=0, description="Where the dense interval ends (agent steps)."
+    )
+    sparse_every_steps: int = Field(
+        500_000, gt=0, description="Checkpoint interval afterwards (agent steps)."
+    )
     keep_replay_last: int = Field(
         1, ge=1, description="Newest checkpoints that keep the replay; the others keep weights only."
     )

@@ -58,8 +58,9 @@ def live_state(info: dict[str, Any] | None) -> str | None:
         return "RUNNING"
     if info["cluster"] == "slurm":
         try:
-            out = subprocess.run(["squeue", "-h", "-j", job_id, "-o", "%T"], capture_output=True,
-                                 text=True, timeout=30)
+            out = subprocess.run(
+                ["squeue", "-h", "-j", job_id, "-o", "%T"], capture_output=True, text=True, timeout=30
+            )
         except (OSError, subprocess.TimeoutExpired):
             return None
         states = out.stdout.split()
@@ -108,9 +109,20 @@ def run_status(run: RunFolder) -> RunStatus | None:
     causes = ", ".join(f"{k} {v}" for k, v in sorted(summary.by_cause.items()))
     if summary.lost:
         causes += (", " if causes else "") + f"killed {summary.lost}"
-    return RunStatus(spec["name"], int(spec["seed"]), state, step, total, newest,
-                     f"{summary.attempts} ({causes})" if causes else str(summary.attempts),
-                     str(info["job_id"]) if info else "-", log_age, sps, eta, error)
+    return RunStatus(
+        spec["name"],
+        int(spec["seed"]),
+        state,
+        step,
+        total,
+        newest,
+        f"{summary.attempts} ({causes})" if causes else str(summary.attempts),
+        str(info["job_id"]) if info else "-",
+        log_age,
+        sps,
+        eta,
+        error,
+    )
 
 
 def all_runs(runs_root: Path) -> list[RunFolder]:
@@ -126,14 +138,34 @@ def _fmt_s(seconds: float | None) -> str:
 
 
 def format_table(statuses: list[RunStatus]) -> str:
-    header = ["experiment", "seed", "state", "steps", "checkpoint", "attempts", "job", "log age", "steps/s", "ETA"]
+    header = [
+        "experiment",
+        "seed",
+        "state",
+        "steps",
+        "checkpoint",
+        "attempts",
+        "job",
+        "log age",
+        "steps/s",
+        "ETA",
+    ]
     rows = [header]
     for s in statuses:
-        rows.append([
-            s.experiment, str(s.seed), s.state, f"{s.step}/{s.total_steps}",
-            "-" if s.newest_checkpoint is None else str(s.newest_checkpoint), s.attempts, s.job_id,
-            _fmt_s(s.log_age_s), "-" if s.steps_per_s is None else f"{s.steps_per_s:.0f}", _fmt_s(s.eta_s),
-        ])
+        rows.append(
+            [
+                s.experiment,
+                str(s.seed),
+                s.state,
+                f"{s.step}/{s.total_steps}",
+                "-" if s.newest_checkpoint is None else str(s.newest_checkpoint),
+                s.attempts,
+                s.job_id,
+                _fmt_s(s.log_age_s),
+                "-" if s.steps_per_s is None else f"{s.steps_per_s:.0f}",
+                _fmt_s(s.eta_s),
+            ]
+        )
     widths = [max(len(r[i]) for r in rows) for i in range(len(header))]
     lines = ["  ".join(c.ljust(w) for c, w in zip(r, widths, strict=True)) for r in rows]
     for s in statuses:

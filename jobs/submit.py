@@ -140,7 +140,9 @@ def submit(specs: list[ExperimentSpec], runs_root: Path, cluster: str) -> list[S
                     jobs_.append(executor.submit(TrainingJob(spec, str(runs_root))))
     out = []
     for spec, run, job in zip(specs, runs, jobs_, strict=True):
-        atomic_write_text(run.root / "job.json", json.dumps(
-            {"cluster": cluster, "job_id": str(job.job_id), "logs": str(job.paths.stdout)}) + "\n")
+        atomic_write_text(
+            run.root / "job.json",
+            json.dumps({"cluster": cluster, "job_id": str(job.job_id), "logs": str(job.paths.stdout)}) + "\n",
+        )
         out.append(Submitted(spec, run, job))
     return out

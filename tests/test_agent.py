@@ -19,8 +19,16 @@ class TableQ(nn.Module):
 
 def make_agent(gamma: float = 0.9) -> DQNAgent:
     table = [[0.0, 1.0], [2.0, 5.0], [3.0, -1.0]]
-    agent = DQNAgent(TableQ(table), TableQ(table), 2, learning_rate=0.1, gamma=gamma, max_grad_norm=100.0,
-                     adam_eps=1e-8, device=torch.device("cpu"))
+    agent = DQNAgent(
+        TableQ(table),
+        TableQ(table),
+        2,
+        learning_rate=0.1,
+        gamma=gamma,
+        max_grad_norm=100.0,
+        adam_eps=1e-8,
+        device=torch.device("cpu"),
+    )
     with torch.no_grad():  # a target that differs from the online net
         agent.target.table.copy_(torch.tensor([[0.0, 0.0], [10.0, 4.0], [-2.0, 6.0]]))
     return agent
@@ -58,7 +66,9 @@ def test_sync_target_and_epsilon_greedy():
 
 def test_state_dict_round_trip():
     a, b = make_agent(), make_agent()
-    a.update(Batch(np.array([[0]]), np.array([0]), np.array([1.0], np.float32), np.array([[1]]), np.array([False])))
+    a.update(
+        Batch(np.array([[0]]), np.array([0]), np.array([1.0], np.float32), np.array([[1]]), np.array([False]))
+    )
     b.load_state_dict(a.state_dict())
     assert torch.equal(a.online.table, b.online.table)
     assert a.optimizer.state_dict()["state"].keys() == b.optimizer.state_dict()["state"].keys()

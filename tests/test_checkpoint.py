@@ -11,8 +11,13 @@ def write(root, step, replay=True):
     arrays = {"obs": np.arange(10, dtype=np.uint8)}
     if replay:
         arrays["replay/frames"] = np.full((5, 3), step % 251, np.uint8)
-    return ck.write_checkpoint(root / f"step-{step:010d}", step, {"model": {"w": torch.full((3,), float(step))}},
-                               arrays, {"step": step})
+    return ck.write_checkpoint(
+        root / f"step-{step:010d}",
+        step,
+        {"model": {"w": torch.full((3,), float(step))}},
+        arrays,
+        {"step": step},
+    )
 
 
 def test_round_trip_without_pickle(tmp_path):

@@ -55,33 +55,58 @@ def test_submit_returns_at_once_and_the_job_goes_on(tmp_path):
         assert again.returncode == 2 and "already running" in again.stderr
     from tests.helpers import wait_for
 
-    wait_for(lambda: bool(ledger(run)) and ledger(run)[-1].get("cause") == "finished", 120, "the job to finish")
+    wait_for(
+        lambda: bool(ledger(run)) and ledger(run)[-1].get("cause") == "finished", 120, "the job to finish"
+    )
 
 
 def test_a_crash_once_recovers_and_is_in_the_ledger(tmp_path):
     runs = tmp_path / "runs"
-    out = make("submit", "EXP=smoke-ram", "CLUSTER=local", "WAIT=1", f"RUNS={runs}",
-               "OVERRIDES=fault.crash_at_step=1500 fault.crash_attempts=1")
+    out = make(
+        "submit",
+        "EXP=smoke-ram",
+        "CLUSTER=local",
+        "WAIT=1",
+        f"RUNS={runs}",
+        "OVERRIDES=fault.crash_at_step=1500 fault.crash_attempts=1",
+    )
     assert out.returncode == 0, out.stdout + out.stderr
     causes = [r["cause"] for r in ledger(runs / "smoke-ram" / "seed-0") if r["event"] == "end"]
     assert causes == ["crash", "finished"]
 
 
 def test_repeated_kill_9_never_leaves_a_bad_checkpoint_and_resume_is_exact(tmp_path):
-    overrides = ["checkpoint.dense_every_steps=200", "checkpoint.dense_until_steps=3000",
-                 "checkpoint.sparse_every_steps=200", "schedule.log_every_steps=100"]
+    overrides = [
+        "checkpoint.dense_every_steps=200",
+        "checkpoint.dense_until_steps=3000",
+        "checkpoint.sparse_every_steps=200",
+        "schedule.log_every_steps=100",
+    ]
     spec = load_experiment("smoke-ram", overrides=overrides)
     reference = RunFolder.of(tmp_path / "ref", spec.name, 0)
     train(spec, reference)
     runs = tmp_path / "runs"
     run = runs / "smoke-ram" / "seed-0"
-    cmd = [sys.executable, "-m", "jobs", "submit", "--exp", "smoke-ram", "--cluster", "debug",
-           "--runs", str(runs), "--overrides", " ".join(overrides)]
+    cmd = [
+        sys.executable,
+        "-m",
+        "jobs",
+        "submit",
+        "--exp",
+        "smoke-ram",
+        "--cluster",
+        "debug",
+        "--runs",
+        str(runs),
+        "--overrides",
+        " ".join(overrides),
+    ]
     rng = random.Random(0)
     resumed_from = []
-    for kill in range(6):
-        proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                                start_new_session=True)
+    for _ in range(6):
+        proc = subprocess.Popen(
+            cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True
+        )
         start = progress_step(run)
         deadline = time.monotonic() + 60
         while progress_step(run) <= start + 50 and time.monotonic() < deadline and proc.poll() is None:

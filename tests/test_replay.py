@@ -11,8 +11,14 @@ def fill(rb: ReplayBuffer, games: list[int], start_value: int = 1, truncate_last
         for t in range(length):
             end = t == length - 1
             truncated = end and truncate_last and g == len(games) - 1
-            rb.add(np.full(rb.frames.shape[1:], v), action=v % 4, reward=float(v), terminated=end and not truncated,
-                   truncated=truncated, first=t == 0)
+            rb.add(
+                np.full(rb.frames.shape[1:], v),
+                action=v % 4,
+                reward=float(v),
+                terminated=end and not truncated,
+                truncated=truncated,
+                first=t == 0,
+            )
             v += 1
         rb.add_last(np.full(rb.frames.shape[1:], v))
         v += 1

@@ -19,7 +19,11 @@ def test_paper_checkpoint_schedule_has_35_checkpoints():
     assert steps[:3] == [100_000, 200_000, 300_000]
     assert steps[9:12] == [1_000_000, 1_500_000, 2_000_000]
     assert steps[-1] == 13_500_000
-    flagged = [s for s in range(0, 13_500_001, 50_000) if is_checkpoint_step(s, 13_500_000, 100_000, 1_000_000, 500_000)]
+    flagged = [
+        s
+        for s in range(0, 13_500_001, 50_000)
+        if is_checkpoint_step(s, 13_500_000, 100_000, 1_000_000, 500_000)
+    ]
     assert flagged == steps
 
 

@@ -28,8 +28,10 @@ if not _slurm_up():
 
 pytestmark = [pytest.mark.slurm, pytest.mark.slow]
 
-LONG = ("schedule.total_steps=12000 checkpoint.dense_every_steps=2000 checkpoint.dense_until_steps=12000 "
-        "checkpoint.sparse_every_steps=2000 schedule.log_every_steps=100")
+LONG = (
+    "schedule.total_steps=12000 checkpoint.dense_every_steps=2000 checkpoint.dense_until_steps=12000 "
+    "checkpoint.sparse_every_steps=2000 schedule.log_every_steps=100"
+)
 
 
 def submit(runs, overrides: str = "", wait: bool = False):

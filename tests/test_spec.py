@@ -4,6 +4,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from pydantic import ValidationError
 
 from jobs.catalogue import SpecError, known_experiments, load_experiment
 
@@ -25,10 +26,11 @@ def test_paper_experiments_hold_the_paper_numbers():
 
 
 def test_overrides_are_validated_like_the_file_and_seed_applies():
-    spec = load_experiment("ram-50k-buffer", seed=3, overrides=["schedule.total_steps=2000000",
-                                                                "replay.capacity=100000"])
+    spec = load_experiment(
+        "ram-50k-buffer", seed=3, overrides=["schedule.total_steps=2000000", "replay.capacity=100000"]
+    )
     assert (spec.seed, spec.schedule.total_steps, spec.replay.capacity) == (3, 2_000_000, 100_000)
-    with pytest.raises(Exception):  # frozen
+    with pytest.raises(ValidationError):  # frozen
         spec.seed = 4  # type: ignore[misc]
 
 
@@ -38,8 +40,14 @@ def test_overrides_are_validated_like_the_file_and_seed_applies():
         (["replay.capacity=-5"], "replay.capacity: Input should be greater than 0"),
         (["replay.capcity=5"], "replay.capcity: unknown field; allowed here: capacity, batch_size"),
         (["bogus.x=1"], "bogus: unknown field; allowed here: name, seed, env"),
-        (["replay.batch_size=64", "replay.capacity=32"], "replay.batch_size (64) must be at most replay.capacity"),
-        (["schedule.learning_starts=200", "schedule.total_steps=100"], "schedule.learning_starts (200) must be at most"),
+        (
+            ["replay.batch_size=64", "replay.capacity=32"],
+            "replay.batch_size (64) must be at most replay.capacity",
+        ),
+        (
+            ["schedule.learning_starts=200", "schedule.total_steps=100"],
+            "schedule.learning_starts (200) must be at most",
+        ),
         (["env.observation=rgb"], "env.observation: Input should be 'image', 'ram' or 'cartpole'"),
         (["schedule.train_every=often"], "schedule.train_every: Input should be a valid integer"),
         (["capacity"], "is not of the form dotted.path=value"),
@@ -52,13 +60,18 @@ def test_bad_specs_name_the_field(overrides, expected):
 
 
 def test_unknown_experiment_lists_the_known_ones():
-    with pytest.raises(SpecError, match="known experiments: .*image-50k-buffer.*ram-50k-buffer"):
+    with pytest.raises(SpecError, match=r"known experiments: .*image-50k-buffer.*ram-50k-buffer"):
         load_experiment("image-50k")
 
 
 def _submit(tmp_path: Path, *args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "jobs", "submit", "--runs", str(tmp_path / "runs"), *args],
-                          capture_output=True, text=True, cwd=ROOT, timeout=120)
+    return subprocess.run(
+        [sys.executable, "-m", "jobs", "submit", "--runs", str(tmp_path / "runs"), *args],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        timeout=120,
+    )
 
 
 @pytest.mark.parametrize(
@@ -73,7 +86,11 @@ def _submit(tmp_path: Path, *args: str) -> subprocess.CompletedProcess:
     ],
 )
 def test_cli_bad_input_one_message_nonzero_nothing_written(tmp_path, args):
-    out = _submit(tmp_path, *args, "--cluster", "local") if "--cluster" not in args else _submit(tmp_path, *args)
+    out = (
+        _submit(tmp_path, *args, "--cluster", "local")
+        if "--cluster" not in args
+        else _submit(tmp_path, *args)
+    )
     assert out.returncode == 2
     assert "Traceback" not in out.stderr
     assert out.stderr.startswith("error: ")

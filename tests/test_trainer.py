@@ -26,9 +26,15 @@ def stop_after(n_calls: int):
 
 @pytest.mark.parametrize("name", ["smoke-ram", "smoke-image"])
 def test_interrupted_and_resumed_equals_uninterrupted(tmp_path, name):
-    spec = small_spec(name, schedule__total_steps=1_200, schedule__learning_starts=300,
-                      checkpoint__dense_every_steps=400, checkpoint__dense_until_steps=1_200,
-                      checkpoint__sparse_every_steps=400, schedule__target_update_every=200)
+    spec = small_spec(
+        name,
+        schedule__total_steps=1_200,
+        schedule__learning_starts=300,
+        checkpoint__dense_every_steps=400,
+        checkpoint__dense_until_steps=1_200,
+        checkpoint__sparse_every_steps=400,
+        schedule__target_update_every=200,
+    )
     straight = RunFolder.of(tmp_path / "a", spec.name, 0)
     assert train(spec, straight).status == "finished"
     resumed = RunFolder.of(tmp_path / "b", spec.name, 0)
@@ -46,9 +52,14 @@ def test_interrupted_and_resumed_equals_uninterrupted(tmp_path, name):
 
 
 def test_resume_continues_from_the_checkpoint_step_and_a_finished_run_says_so(tmp_path, caplog):
-    spec = small_spec("smoke-ram", schedule__total_steps=900, schedule__learning_starts=100,
-                      checkpoint__dense_every_steps=300, checkpoint__dense_until_steps=900,
-                      checkpoint__keep_replay_last=2)
+    spec = small_spec(
+        "smoke-ram",
+        schedule__total_steps=900,
+        schedule__learning_starts=100,
+        checkpoint__dense_every_steps=300,
+        checkpoint__dense_until_steps=900,
+        checkpoint__keep_replay_last=2,
+    )
     run = RunFolder.of(tmp_path, spec.name, 0)
     train(spec, run, should_stop=stop_after(400))
     # simulate a hard kill after step 400: the checkpoint at 400 is lost, 300 stays
@@ -73,7 +84,14 @@ def test_run_folder_layout(tmp_path):
     assert names == ["step-0000001000", "step-0000002000", "step-0000003000"]
     newest = run.checkpoint_dir(3000)
     files = json.loads((newest / "manifest.json").read_text())["files"]
-    assert {"model.pt", "target.pt", "optimizer.pt", "torch_rng.pt", "state.json", "replay/frames.npy"} <= set(files)
+    assert {
+        "model.pt",
+        "target.pt",
+        "optimizer.pt",
+        "torch_rng.pt",
+        "state.json",
+        "replay/frames.npy",
+    } <= set(files)
     assert not (run.checkpoint_dir(1000) / "replay").exists()  # replay only in the newest
     assert list(run.tensorboard.glob("events.out.tfevents.*"))
     kinds = {json.loads(x)["kind"] for x in run.metrics_jsonl.read_text().splitlines()}
