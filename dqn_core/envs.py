@@ -39,7 +39,7 @@ class Env(Protocol):
     obs_shape: tuple[int, ...]
     obs_dtype: np.dtype
 
-    def reset(self) -> np.ndarray: ...
+    def reset(self, seed: int | None = None) -> np.ndarray: ...
     def step(self, action: int) -> StepResult: ...
     def newest_frame(self, obs: np.ndarray) -> np.ndarray: ...
     def get_state(self) -> dict[str, Any]: ...
@@ -109,14 +109,15 @@ class BreakoutEnv:
         self._episode_steps = 0
 
     # -- stepping ---------------------------------------------------------------------------
-    def reset(self) -> np.ndarray:
-        """Start a new game (no-op start, then FIRE) and return the first observation."""
+    def reset(self, seed: int | None = None) -> np.ndarray:
+        """Start a new game (no-op start, then FIRE) and return the first observation; a
+        ``seed`` reseeds the emulator and the no-op RNG first (one seed per evaluation game)."""
         if self._pre is not None:
-            frame, _ = self._pre.reset()
+            frame, _ = self._pre.reset(seed=seed)
             self._stack[:] = 0
             self._stack[-1] = frame
         else:
-            self._base.reset()
+            self._base.reset(seed=seed)
             noops = int(self._base.np_random.integers(1, self.noop_max + 1)) if self.noop_max else 0
             for _ in range(noops):
                 self.ale.act(0)
@@ -223,8 +224,8 @@ class CartPoleEnv:
         self.obs_dtype = np.dtype(np.float32)
         self._episode_steps = 0
 
-    def reset(self) -> np.ndarray:
-        obs, _ = self._env.reset()
+    def reset(self, seed: int | None = None) -> np.ndarray:
+        obs, _ = self._env.reset(seed=seed)
         self._episode_steps = 0
         return obs.astype(np.float32)
 

@@ -52,3 +52,12 @@ class Mlp(nn.Module):
             bits = (obs.unsqueeze(-1) >> self._shifts) & 1
             obs = bits.flatten(1)
         return self.body(obs.float())
+
+
+def build_q_network(
+    observation: str, num_actions: int, obs_shape: tuple[int, ...], mlp_hidden_sizes: tuple[int, ...]
+) -> nn.Module:
+    """The paper's network for an observation kind: Nature CNN for images, MLP otherwise."""
+    if observation == "image":
+        return NatureCNN(obs_shape[0], num_actions)
+    return Mlp(obs_shape[0], tuple(mlp_hidden_sizes), num_actions, unpack_bits=observation == "ram")

@@ -22,7 +22,7 @@ from dqn_core import checkpoint as ckpt_io
 from dqn_core.agent import DQNAgent
 from dqn_core.envs import BreakoutEnv, CartPoleEnv, make_env
 from dqn_core.metrics import MetricsLog, atomic_write_text
-from dqn_core.networks import Mlp, NatureCNN
+from dqn_core.networks import build_q_network
 from dqn_core.replay import ReplayBuffer
 from dqn_core.run_folder import RunFolder
 from dqn_core.schedules import epsilon_at, is_checkpoint_step
@@ -77,12 +77,7 @@ def configure_torch(spec: ExperimentSpec) -> None:
 
 
 def build_network(spec: ExperimentSpec, num_actions: int, obs_shape: tuple[int, ...]) -> torch.nn.Module:
-    """The paper's network for the observation kind."""
-    if spec.env.observation == "image":
-        return NatureCNN(obs_shape[0], num_actions)
-    return Mlp(
-        obs_shape[0], spec.agent.mlp_hidden_sizes, num_actions, unpack_bits=spec.env.observation == "ram"
-    )
+    return build_q_network(spec.env.observation, num_actions, obs_shape, spec.agent.mlp_hidden_sizes)
 
 
 def build(spec: ExperimentSpec, device: torch.device) -> Pieces:

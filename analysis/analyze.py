@@ -1,0 +1,131 @@
+"""Evaluate every checkpoint of a run that is not yet in the tables, under one protocol."""
+
+from __future__ import annotations
+
+import json
+import logging
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import torch
+
+from analysis import tables
+from analysis.evaluate import Episode, evaluate, load_network
+from analysis.protocol import Protocol
+from dqn_core import checkpoint as ck
+from dqn_core.run_folder import RunFolder
+from jobs.spec import ExperimentSpec
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class AnalyzeReport:
+    evaluated: int = 0
+    skipped_done: int = 0
+    skipped_bad: int = 0
+    episodes: int = 0
+
+
+def runs_of(runs_root: Path, experiment: str, seed: int | None) -> list[RunFolder]:
+    runs = [RunFolder(p.parent) for p in sorted((runs_root / experiment).glob("seed-*/spec.json"))]
+    if seed is not None:
+        runs = [r for r in runs if r.root.name == f"seed-{seed}"]
+    return runs
+
+
+def checkpoint_keys(spec: ExperimentSpec, c: ck.Checkpoint, protocol: Protocol) -> dict[str, object]:
+    counters = ck.load_state(c)["counters"]
+    return {
+        "checkpoint_step": c.step,
+        "checkpoint_frames": c.step * spec.env.frame_skip,
+        "training_lives": int(counters["lives_lost"]),
+        "train_wall_s": float(counters["train_wall_s"]),
+        "checkpoint_sha256": c.manifest["files"]["model.pt"]["sha256"],
+        "protocol_id": protocol.protocol_id,
+    }
+
+
+def episodes_table(keys: dict[str, object], episodes: list[Episode], protocol: Protocol) -> pa.Table:
+    n = len(episodes)
+    cols = {k: [v] * n for k, v in keys.items()}
+    cols.update(
+        episode=[e.episode for e in episodes], episode_seed=[e.episode_seed for e in episodes],
+        reward=[e.reward for e in episodes], length_steps=[e.length_steps for e in episodes],
+        terminated=[e.terminated for e in episodes], truncated=[e.truncated for e in episodes],
+        actions=[np.asarray(e.actions, np.uint8).tobytes() for e in episodes],
+    )
+    return pa.table(cols, schema=tables.with_metadata(tables.EPISODES_SCHEMA, protocol))
+
+
+def summary_table(keys: dict[str, object], episodes: pa.Table, protocol: Protocol) -> pa.Table:
+    stats = tables.summarize_rewards(episodes["reward"].to_numpy(), episodes["truncated"].to_numpy(),
+                                     seed=int(keys["checkpoint_step"]))  # type: ignore[call-overload]
+    row = {**keys, **stats}
+    return pa.table({k: [v] for k, v in row.items()}, schema=tables.with_metadata(tables.SUMMARY_SCHEMA, protocol))
+
+
+def analyze(
+    runs_root: Path, results_root: Path, experiment: str, seed: int | None, protocol: Protocol,
+    progress_bar: bool | None = None,
+) -> AnalyzeReport:
+    """Evaluate each verified checkpoint that has no summary row under ``protocol`` yet."""
+    report = AnalyzeReport()
+    device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    runs = runs_of(runs_root, experiment, seed)
+    if not runs:
+        raise FileNotFoundError(f"no runs of {experiment!r} under {runs_root}")
+    bar_on = sys.stderr.isatty() if progress_bar is None else progress_bar
+    for run in runs:
+        spec = ExperimentSpec.model_validate(json.loads(run.spec_path.read_text()))
+        todo = []
+        for d in sorted(ck.committed_dirs(run.checkpoints), key=lambda p: p.name):
+            try:
+                c = ck.verify(d)
+            except ck.CheckpointError as e:
+                log.warning("skipping checkpoint that fails verification: %s", e)
+                report.skipped_bad += 1
+                continue
+            summary_path = tables.partition_dir(results_root, "summary", spec.name, spec.seed) / tables.file_name(
+                c.step, protocol.protocol_id)
+            if summary_path.exists():
+                report.skipped_done += 1
+                continue
+            todo.append((c, summary_path))
+        for n, (c, summary_path) in enumerate(todo, start=1):
+            keys = checkpoint_keys(spec, c, protocol)
+            episodes_path = tables.partition_dir(results_root, "episodes", spec.name, spec.seed) / tables.file_name(
+                c.step, protocol.protocol_id)
+            if not episodes_path.exists():
+                net, _ = load_network(spec, ck.load_torch(c, "model", device), device)
+                episodes = _evaluate_with_progress(spec, net, protocol, device, bar_on,
+                                                   f"{spec.name} seed {spec.seed} step {c.step} ({n}/{len(todo)})")
+                tables.write_once(episodes_table(keys, episodes, protocol), episodes_path)
+            ep_table = pq.read_table(episodes_path)
+            tables.write_once(summary_table(keys, ep_table, protocol), summary_path)
+            rewards = ep_table["reward"].to_numpy()
+            log.info("%s seed %d step %d: mean %.1f min %.1f max %.1f over %d episodes", spec.name, spec.seed,
+                     c.step, rewards.mean(), rewards.min(), rewards.max(), rewards.size)
+            report.evaluated += 1
+            report.episodes += int(rewards.size)
+    return report
+
+
+def _evaluate_with_progress(spec, net, protocol, device, bar_on: bool, label: str) -> list[Episode]:  # noqa: ANN001
+    if bar_on:
+        from tqdm import tqdm
+
+        with tqdm(total=protocol.episodes, desc=label, unit="ep") as bar:
+            return evaluate(spec, net, protocol, device, on_episode=lambda e: bar.update(1))
+    count = {"n": 0}
+
+    def note(e: Episode) -> None:
+        count["n"] += 1
+        if count["n"] % max(1, protocol.episodes // 4) == 0:
+            log.info("%s: %d/%d episodes", label, count["n"], protocol.episodes)
+
+    return evaluate(spec, net, protocol, device, on_episode=note)

@@ -1,0 +1,123 @@
+"""Checkpoint -> one row per evaluation episode: many games at once, one batched forward.
+
+Every game gets a fixed quota of episodes (game ``g`` plays episodes ``g, g+K, g+2K, ...``),
+so short episodes do not finish first and bias the mean, and each episode's seed alone
+decides its reward.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+
+from analysis.protocol import Protocol
+from dqn_core.envs import make_env
+from dqn_core.networks import build_q_network
+from jobs.spec import ExperimentSpec
+
+
+@dataclass
+class Episode:
+    episode: int
+    episode_seed: int
+    reward: float = 0.0
+    length_steps: int = 0
+    terminated: bool = False
+    truncated: bool = False
+    actions: list[int] = field(default_factory=list)
+
+
+def load_network(spec: ExperimentSpec, model_state: dict[str, Any], device: torch.device) -> tuple[Any, Any]:
+    """The checkpoint's online network, in eval mode, and an env to learn its shapes from."""
+    probe = make_env(spec.env.observation, 0, spec.env.noop_max, spec.env.frame_skip, spec.env.frame_stack)
+    net = build_q_network(spec.env.observation, probe.num_actions, probe.obs_shape, spec.agent.mlp_hidden_sizes)
+    net.load_state_dict(model_state)
+    return net.to(device).eval(), probe
+
+
+def make_eval_env(spec: ExperimentSpec, protocol: Protocol) -> Any:
+    e = spec.env
+    return make_env(e.observation, 0, protocol.noop_max, e.frame_skip, e.frame_stack, protocol.max_episode_steps)
+
+
+def evaluate(
+    spec: ExperimentSpec,
+    net: torch.nn.Module,
+    protocol: Protocol,
+    device: torch.device,
+    parallel_games: int | None = None,
+    on_episode: Callable[[Episode], None] | None = None,
+) -> list[Episode]:
+    """Play ``protocol.episodes`` whole games with epsilon-greedy ``net``; ``on_episode`` is
+    called as each one ends (progress)."""
+    k = max(1, min(parallel_games or protocol.parallel_games, protocol.episodes))
+    envs = [make_eval_env(spec, protocol) for _ in range(k)]
+    quotas = [list(range(g, protocol.episodes, k)) for g in range(k)]
+    current: list[Episode | None] = [None] * k
+    rngs: list[np.random.Generator | None] = [None] * k
+    obs: list[np.ndarray | None] = [None] * k
+    done: list[Episode] = []
+
+    def start(g: int) -> None:
+        if not quotas[g]:
+            current[g] = None
+            return
+        i = quotas[g].pop(0)
+        ep = Episode(i, protocol.episode_seed(i))
+        current[g], rngs[g] = ep, np.random.default_rng(ep.episode_seed)
+        obs[g] = envs[g].reset(seed=ep.episode_seed)
+
+    for g in range(k):
+        start(g)
+    with torch.inference_mode():
+        while any(c is not None for c in current):
+            active = [g for g in range(k) if current[g] is not None]
+            batch = torch.as_tensor(np.stack([obs[g] for g in active]), device=device)
+            greedy = net(batch).argmax(dim=1).cpu().numpy()
+            for g, best in zip(active, greedy, strict=True):
+                ep, rng = current[g], rngs[g]
+                assert ep is not None and rng is not None
+                explore = rng.random() < protocol.epsilon
+                random_action = int(rng.integers(envs[g].num_actions))
+                action = random_action if explore else int(best)
+                result = envs[g].step(action)
+                ep.actions.append(action)
+                ep.reward += result.reward
+                ep.length_steps += 1
+                obs[g] = result.obs
+                if result.game_over or result.truncated:
+                    ep.terminated, ep.truncated = result.game_over, result.truncated
+                    done.append(ep)
+                    if on_episode is not None:
+                        on_episode(ep)
+                    start(g)
+    return sorted(done, key=lambda e: e.episode)
+
+
+def replay_episode(
+    spec: ExperimentSpec, protocol: Protocol, episode_seed: int, actions: list[int],
+    on_frame: Callable[[np.ndarray], None] | None = None,
+    net: torch.nn.Module | None = None, on_q: Callable[[np.ndarray], None] | None = None,
+) -> float:
+    """Re-play a logged episode from its seed and actions (no network needed); returns the
+    reward, which must equal the logged one. ``on_frame`` gets each RGB screen, ``on_q`` the
+    Q-values of each observation when ``net`` is given."""
+    env = make_eval_env(spec, protocol)
+    obs = env.reset(seed=episode_seed)
+    total = 0.0
+    for action in actions:
+        if on_frame is not None:
+            on_frame(env.render_rgb())
+        if net is not None and on_q is not None:
+            with torch.inference_mode():
+                on_q(net(torch.as_tensor(obs[None])).cpu().numpy()[0])
+        result = env.step(int(action))
+        total += result.reward
+        obs = result.obs
+    if on_frame is not None:
+        on_frame(env.render_rgb())
+    return total

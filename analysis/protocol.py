@@ -1,0 +1,43 @@
+"""The evaluation protocol, stated once and stored with every row it produced."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import asdict, dataclass
+
+RANDOM_SCORE = 1.7
+HUMAN_SCORE = 30.5
+
+
+@dataclass(frozen=True)
+class Protocol:
+    """The paper's evaluation: whole games (5 lives), epsilon-greedy 0.01, FIRE after reset
+    (and after each lost life for the RAM agent, whose rules say so), a cap of 108,000
+    emulator frames (27,000 agent steps) with truncation recorded, unclipped score."""
+
+    episodes: int = 100
+    epsilon: float = 0.01
+    max_episode_steps: int = 27_000
+    noop_max: int = 30
+    parallel_games: int = 8
+    base_seed: int = 20210000
+
+    @property
+    def protocol_id(self) -> str:
+        """Changes whenever anything that decides a reward changes (not ``parallel_games``:
+        each episode's seed alone decides it)."""
+        fields = {k: v for k, v in asdict(self).items() if k != "parallel_games"}
+        return hashlib.sha256(json.dumps(fields, sort_keys=True).encode()).hexdigest()[:12]
+
+    def episode_seed(self, episode: int) -> int:
+        """A fixed seed per episode index, so a re-run reproduces every reward exactly."""
+        digest = hashlib.sha256(f"{self.base_seed}:{episode}".encode()).digest()
+        return int.from_bytes(digest[:4], "little")
+
+    def to_json(self) -> str:
+        return json.dumps({**asdict(self), "protocol_id": self.protocol_id}, sort_keys=True)
+
+
+def human_normalized(score: float) -> float:
+    return (score - RANDOM_SCORE) / (HUMAN_SCORE - RANDOM_SCORE)

@@ -1,0 +1,131 @@
+"""Parquet tables: schemas, atomic writes, readers. Every Parquet column is named here.
+
+Layout (hive-partitioned; ``experiment`` and ``seed`` come from the folder names)::
+
+    RESULTS/episodes/experiment=<exp>/seed=<s>/ckpt-<10-digit step>-<protocol_id>.parquet
+    RESULTS/summary/experiment=<exp>/seed=<s>/ckpt-<10-digit step>-<protocol_id>.parquet
+
+A file appears by a hard link from a temporary name that no reader globs (``.tmp-*``, not
+ending in ``.parquet``); the link fails when the file exists, so two analyses at once never
+write a checkpoint's rows twice.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import uuid
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.dataset as ds
+import pyarrow.parquet as pq
+
+from analysis.protocol import Protocol, human_normalized
+
+KEY_FIELDS = [
+    pa.field("checkpoint_step", pa.int64(), nullable=False),
+    pa.field("checkpoint_frames", pa.int64(), nullable=False),
+    pa.field("training_lives", pa.int64(), nullable=False),
+    pa.field("train_wall_s", pa.float64(), nullable=False),
+    pa.field("checkpoint_sha256", pa.string(), nullable=False),
+    pa.field("protocol_id", pa.string(), nullable=False),
+]
+EPISODES_SCHEMA = pa.schema([
+    *KEY_FIELDS,
+    pa.field("episode", pa.int32(), nullable=False),
+    pa.field("episode_seed", pa.int64(), nullable=False),
+    pa.field("reward", pa.float64(), nullable=False),
+    pa.field("length_steps", pa.int32(), nullable=False),
+    pa.field("terminated", pa.bool_(), nullable=False),
+    pa.field("truncated", pa.bool_(), nullable=False),
+    pa.field("actions", pa.binary(), nullable=False),  # uint8 per step: replays the episode
+])
+SUMMARY_SCHEMA = pa.schema([
+    *KEY_FIELDS,
+    pa.field("n_episodes", pa.int32(), nullable=False),
+    pa.field("reward_mean", pa.float64(), nullable=False),
+    pa.field("reward_min", pa.float64(), nullable=False),
+    pa.field("reward_max", pa.float64(), nullable=False),
+    pa.field("reward_std", pa.float64(), nullable=False),
+    pa.field("reward_median", pa.float64(), nullable=False),
+    pa.field("reward_iqm", pa.float64(), nullable=False),
+    pa.field("reward_mean_ci_low", pa.float64(), nullable=False),
+    pa.field("reward_mean_ci_high", pa.float64(), nullable=False),
+    pa.field("n_truncated", pa.int32(), nullable=False),
+    pa.field("human_normalized_mean", pa.float64(), nullable=False),
+])
+PARTITIONING = ds.partitioning(pa.schema([("experiment", pa.string()), ("seed", pa.int32())]), flavor="hive")
+
+
+def code_version() -> str:
+    try:
+        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                             cwd=Path(__file__).parent, timeout=10)
+        return out.stdout.strip() or "unknown"
+    except (OSError, subprocess.TimeoutExpired):
+        return "unknown"
+
+
+def with_metadata(schema: pa.Schema, protocol: Protocol) -> pa.Schema:
+    return schema.with_metadata({"protocol": protocol.to_json(), "code_version": code_version()})
+
+
+def partition_dir(root: Path, table: str, experiment: str, seed: int) -> Path:
+    return root / table / f"experiment={experiment}" / f"seed={seed}"
+
+
+def file_name(step: int, protocol_id: str) -> str:
+    return f"ckpt-{step:010d}-{protocol_id}.parquet"
+
+
+def write_once(table: pa.Table, path: Path) -> bool:
+    """Write ``table`` at ``path`` unless it exists; False when another writer got there first."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.parent / f".tmp-{uuid.uuid4().hex}"
+    try:
+        pq.write_table(table, tmp, compression="zstd")
+        with open(tmp, "rb") as f:
+            os.fsync(f.fileno())
+        try:
+            os.link(tmp, path)
+        except FileExistsError:
+            return False
+        return True
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def summarize_rewards(rewards: np.ndarray, truncated: np.ndarray, seed: int = 0) -> dict[str, Any]:
+    """Statistics of one checkpoint's episodes; the CI is a 95% bootstrap of the mean."""
+    r = np.asarray(rewards, dtype=np.float64)
+    rng = np.random.default_rng(seed)
+    boot = r[rng.integers(0, r.size, size=(2000, r.size))].mean(axis=1)
+    q25, q75 = np.percentile(r, [25, 75])
+    middle = r[(r >= q25) & (r <= q75)]
+    return {
+        "n_episodes": int(r.size),
+        "reward_mean": float(r.mean()),
+        "reward_min": float(r.min()),
+        "reward_max": float(r.max()),
+        "reward_std": float(r.std(ddof=1)) if r.size > 1 else 0.0,
+        "reward_median": float(np.median(r)),
+        "reward_iqm": float(middle.mean()),
+        "reward_mean_ci_low": float(np.percentile(boot, 2.5)),
+        "reward_mean_ci_high": float(np.percentile(boot, 97.5)),
+        "n_truncated": int(np.asarray(truncated).sum()),
+        "human_normalized_mean": human_normalized(float(r.mean())),
+    }
+
+
+def read(root: Path, table: str) -> pa.Table:
+    """A whole table with ``experiment`` and ``seed`` columns from the partition folders."""
+    path = root / table
+    if not path.is_dir() or not any(path.rglob("*.parquet")):
+        schema = EPISODES_SCHEMA if table == "episodes" else SUMMARY_SCHEMA
+        return pa.table({f.name: pa.array([], f.type) for f in schema}).append_column(
+            "experiment", pa.array([], pa.string())).append_column("seed", pa.array([], pa.int32()))
+    return ds.dataset(path, format="parquet", partitioning=PARTITIONING,
+                      exclude_invalid_files=False).to_table()
