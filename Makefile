@@ -18,12 +18,15 @@ WAIT ?=
 RUNS ?= runs
 RESULTS ?= results
 EPISODES ?= 100
+EXPS ?=
+BY ?= lives
+MAX_EPISODE_STEPS ?=
 PYTEST_ARGS ?=
 
 WAIT_FLAG := $(if $(filter 1 yes true,$(WAIT)),--wait)
 RUN_ARGS := --runs "$(RUNS)" $(if $(EXP),--exp "$(EXP)") $(if $(SEED),--seed "$(SEED)")
 
-.PHONY: help venv submit status logs cancel test lint slurm-up slurm-down
+.PHONY: help venv submit status logs cancel test lint slurm-up analyze compare videos
 
 help:
 	@echo "make submit EXP=<experiment> [SEED=n | SEEDS=0-4] [OVERRIDES='a.b=v ...'] [CLUSTER=auto|local|slurm|debug] [WAIT=1] [RUNS=runs/]"
@@ -59,3 +62,14 @@ lint: venv
 
 slurm-up:
 	@bash scripts/slurm-up.sh
+
+analyze: venv
+	@$(PY) -m analysis evaluate $(RUN_ARGS) --results "$(RESULTS)" --episodes "$(EPISODES)" --cluster "$(CLUSTER)" $(WAIT_FLAG) \
+		$(if $(MAX_EPISODE_STEPS),--max-episode-steps "$(MAX_EPISODE_STEPS)")
+
+compare: venv
+	@$(PY) -m analysis compare --exps "$(EXPS)" --by "$(BY)" --results "$(RESULTS)"
+
+videos: venv
+	@$(PY) -m analysis videos $(RUN_ARGS) --results "$(RESULTS)" --episodes "$(EPISODES)" \
+		$(if $(MAX_EPISODE_STEPS),--max-episode-steps "$(MAX_EPISODE_STEPS)")

@@ -1,0 +1,167 @@
+"""``python -m analysis evaluate|compare|videos`` (the Makefile's analyze, compare, videos).
+
+The only place of the analysis stage that reads argv. User mistakes end in one message and
+exit status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+
+EXIT_USAGE = 2
+
+
+class UsageError(Exception):
+    pass
+
+
+def _protocol(args: argparse.Namespace):  # noqa: ANN202
+    from analysis.protocol import Protocol
+
+    try:
+        episodes = int(args.episodes)
+        max_steps = int(args.max_episode_steps)
+    except ValueError:
+        raise UsageError(f"EPISODES={args.episodes!r} / max episode steps {args.max_episode_steps!r}: "
+                         "expected positive integers") from None
+    if episodes < 1 or max_steps < 1:
+        raise UsageError(f"EPISODES must be >= 1 (got {episodes}); max episode steps >= 1 (got {max_steps})")
+    return Protocol(episodes=episodes, max_episode_steps=max_steps)
+
+
+def _seed(args: argparse.Namespace) -> int | None:
+    if args.seed in (None, ""):
+        return None
+    if not str(args.seed).isdigit():
+        raise UsageError(f"SEED={args.seed!r}: expected a non-negative integer")
+    return int(args.seed)
+
+
+def _known(runs: Path) -> str:
+    names = sorted({p.parent.parent.name for p in runs.glob("*/seed-*/spec.json")})
+    return ", ".join(names) or "none"
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    import pyarrow.compute as pc
+
+    from analysis import plots, tables
+    from analysis.analyze import analyze, runs_of
+    from dqn_core import checkpoint as ck
+    from jobs.spec import ExperimentSpec
+
+    runs_root, results = Path(args.runs), Path(args.results)
+    protocol = _protocol(args)
+    seed = _seed(args)
+    if not args.exp or not runs_of(runs_root, args.exp, seed):
+        raise UsageError(f"no runs of EXP={args.exp!r}{'' if seed is None else f' SEED={seed}'} under {runs_root}; "
+                         f"runs there: {_known(runs_root)}")
+    if args.cluster not in ("auto", "local", "debug", "slurm"):
+        raise UsageError(f"CLUSTER={args.cluster!r} is not one of auto, local, slurm, debug")
+    if args.cluster == "slurm":
+        from jobs.submit import submit_analysis
+
+        for job_id, log_path in submit_analysis(sys.argv[1:], runs_root, args.exp, seed, args.wait):
+            print(f"submitted analysis job {job_id}; log: {log_path}")
+        return 0
+    report = analyze(runs_root, results, args.exp, seed, protocol)
+    summary = tables.read(results, "summary")
+    mine = summary.filter(pc.equal(summary["experiment"], args.exp)) if summary.num_rows else summary
+    if mine.num_rows:
+        plots.learning_curves(mine, args.exp, results / "plots")
+        for run in runs_of(runs_root, args.exp, seed):  # Q-values along the newest checkpoint's best episode
+            spec = ExperimentSpec.model_validate(json.loads(run.spec_path.read_text()))
+            if spec.env.observation == "cartpole":
+                continue
+            newest = ck.latest_verified(run.checkpoints, need_replay=False)
+            if newest is not None and newest.step in set(mine["checkpoint_step"].to_pylist()):
+                from analysis.videos import q_values_for_checkpoint
+
+                q_values_for_checkpoint(results, spec, newest.step, protocol, ck.load_torch(newest, "model"))
+    print(f"{args.exp}: evaluated {report.evaluated} checkpoints ({report.episodes} episodes), "
+          f"{report.skipped_done} already done, {report.skipped_bad} failed verification; tables under "
+          f"{results}/episodes and {results}/summary, plots under {results}/plots")
+    return 0
+
+
+def cmd_compare(args: argparse.Namespace) -> int:
+    from analysis import plots, tables
+    from analysis.compare import BUDGETS, compare
+
+    experiments = args.exps.split()
+    if not experiments:
+        raise UsageError('EXPS is required, e.g. EXPS="ram-50k-buffer image-50k-buffer"')
+    if args.by not in BUDGETS:
+        raise UsageError(f"BY={args.by!r}: choose one of {', '.join(BUDGETS)}")
+    try:
+        print(compare(Path(args.results), experiments, args.by))
+    except LookupError as e:
+        raise UsageError(str(e)) from None
+    summary = tables.read(Path(args.results), "summary")
+    plots.comparison_curves(summary, experiments, args.by, Path(args.results) / "plots")
+    print(f"\nwritten under {args.results}/compare and {args.results}/plots")
+    return 0
+
+
+def cmd_videos(args: argparse.Namespace) -> int:
+    from analysis import tables
+    from analysis.analyze import runs_of
+    from analysis.videos import videos_for_checkpoint
+    from jobs.spec import ExperimentSpec
+
+    runs_root, results = Path(args.runs), Path(args.results)
+    protocol = _protocol(args)
+    seed = _seed(args)
+    runs = runs_of(runs_root, args.exp or "", seed)
+    if not runs:
+        raise UsageError(f"no runs of EXP={args.exp!r} under {runs_root}; runs there: {_known(runs_root)}")
+    count = 0
+    for run in runs:
+        spec = ExperimentSpec.model_validate(json.loads(run.spec_path.read_text()))
+        part = tables.partition_dir(results, "episodes", spec.name, spec.seed)
+        steps = sorted(int(p.name.split("-")[1]) for p in part.glob(f"ckpt-*-{protocol.protocol_id}.parquet"))
+        if not steps:
+            raise UsageError(f"{spec.name} seed {spec.seed}: nothing evaluated under this protocol; "
+                             "run make analyze first")
+        for step in steps:
+            for path in videos_for_checkpoint(results, spec, step, protocol):
+                print(path)
+                count += 1
+    print(f"{count} videos under {results}/videos")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    parser = argparse.ArgumentParser(prog="python -m analysis", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+    for name, fn in (("evaluate", cmd_evaluate), ("videos", cmd_videos)):
+        p = sub.add_parser(name)
+        p.add_argument("--exp", default="")
+        p.add_argument("--seed", default=None)
+        p.add_argument("--runs", default="runs")
+        p.add_argument("--results", default="results")
+        p.add_argument("--episodes", default="100")
+        p.add_argument("--max-episode-steps", default="27000")
+        p.add_argument("--cluster", default="auto")
+        p.add_argument("--wait", action="store_true")
+        p.set_defaults(fn=fn)
+    p = sub.add_parser("compare")
+    p.add_argument("--exps", default="")
+    p.add_argument("--by", default="lives")
+    p.add_argument("--results", default="results")
+    p.set_defaults(fn=cmd_compare)
+    args = parser.parse_args(argv)
+    try:
+        return args.fn(args)
+    except UsageError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return EXIT_USAGE
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,83 @@
+"""Re-render logged episodes from their seed and actions (MP4), one frame at a time: the
+frames of an episode are never all in memory. The replayed reward must equal the logged one."""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pyarrow.compute as pc
+import pyarrow.parquet as pq
+import torch
+
+from analysis import tables
+from analysis.evaluate import load_network, replay_episode
+from analysis.plots import q_values_plot
+from analysis.protocol import Protocol
+from jobs.spec import ExperimentSpec
+
+log = logging.getLogger(__name__)
+ACTION_NAMES = {"image": ["NOOP", "FIRE", "RIGHT", "LEFT"], "ram": ["NOOP", "RIGHT", "LEFT"]}
+
+
+class ReplayMismatch(RuntimeError):
+    """A re-played episode did not earn its logged reward."""
+
+
+def render_episode(spec: ExperimentSpec, protocol: Protocol, row: dict, path: Path, fps: int = 30) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".tmp-{path.name}")
+    writer: cv2.VideoWriter | None = None
+
+    def on_frame(rgb: np.ndarray) -> None:
+        nonlocal writer
+        if writer is None:
+            h, w = rgb.shape[:2]
+            writer = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w * 2, h * 2))
+        big = cv2.resize(rgb, (rgb.shape[1] * 2, rgb.shape[0] * 2), interpolation=cv2.INTER_NEAREST)
+        writer.write(cv2.cvtColor(big, cv2.COLOR_RGB2BGR))
+
+    actions = np.frombuffer(row["actions"], dtype=np.uint8).tolist()
+    try:
+        reward = replay_episode(spec, protocol, row["episode_seed"], actions, on_frame=on_frame)
+    finally:
+        if writer is not None:
+            writer.release()
+    if reward != row["reward"]:
+        tmp.unlink(missing_ok=True)
+        raise ReplayMismatch(f"episode {row['episode']} replayed to {reward}, logged {row['reward']}")
+    tmp.replace(path)
+    return path
+
+
+def best_and_median(results_root: Path, spec: ExperimentSpec, step: int, protocol: Protocol) -> dict[str, dict]:
+    path = tables.partition_dir(results_root, "episodes", spec.name, spec.seed) / tables.file_name(
+        step, protocol.protocol_id)
+    t = pq.read_table(path)
+    order = pc.sort_indices(t, sort_keys=[("reward", "ascending"), ("episode", "ascending")]).to_pylist()
+    rows = t.take(order).to_pylist()
+    return {"best": rows[-1], "median": rows[len(rows) // 2]}
+
+
+def videos_for_checkpoint(results_root: Path, spec: ExperimentSpec, step: int, protocol: Protocol) -> list[Path]:
+    out = results_root / "videos" / spec.name / f"seed-{spec.seed}"
+    paths = []
+    for which, row in best_and_median(results_root, spec, step, protocol).items():
+        name = f"step-{step:010d}-{which}-episode-{row['episode']}-reward-{row['reward']:.0f}.mp4"
+        paths.append(render_episode(spec, protocol, row, out / name))
+    return paths
+
+
+def q_values_for_checkpoint(results_root: Path, spec: ExperimentSpec, step: int, protocol: Protocol,
+                            model_state: dict) -> Path:
+    """Q-values of each action along the checkpoint's best episode (the paper's Figure 4)."""
+    row = best_and_median(results_root, spec, step, protocol)["best"]
+    net, _ = load_network(spec, model_state, torch.device("cpu"))
+    qs: list[np.ndarray] = []
+    actions = np.frombuffer(row["actions"], dtype=np.uint8).tolist()
+    replay_episode(spec, protocol, row["episode_seed"], actions, net=net, on_q=qs.append)
+    path = results_root / "plots" / f"q-values-{spec.name}-seed-{spec.seed}-step-{step:010d}.png"
+    title = f"{spec.name} seed {spec.seed}, step {step}: episode {row['episode']} (reward {row['reward']:.0f})"
+    return q_values_plot(np.stack(qs), ACTION_NAMES.get(spec.env.observation, []), title, path)
