@@ -19,15 +19,17 @@ class UsageError(Exception):
     pass
 
 
-def _protocol(args: argparse.Namespace):  # noqa: ANN202
+def _protocol(args: argparse.Namespace):
     from analysis.protocol import Protocol
 
     try:
         episodes = int(args.episodes)
         max_steps = int(args.max_episode_steps)
     except ValueError:
-        raise UsageError(f"EPISODES={args.episodes!r} / max episode steps {args.max_episode_steps!r}: "
-                         "expected positive integers") from None
+        raise UsageError(
+            f"EPISODES={args.episodes!r} / max episode steps {args.max_episode_steps!r}: "
+            "expected positive integers"
+        ) from None
     if episodes < 1 or max_steps < 1:
         raise UsageError(f"EPISODES must be >= 1 (got {episodes}); max episode steps >= 1 (got {max_steps})")
     return Protocol(episodes=episodes, max_episode_steps=max_steps)
@@ -58,8 +60,10 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     protocol = _protocol(args)
     seed = _seed(args)
     if not args.exp or not runs_of(runs_root, args.exp, seed):
-        raise UsageError(f"no runs of EXP={args.exp!r}{'' if seed is None else f' SEED={seed}'} under {runs_root}; "
-                         f"runs there: {_known(runs_root)}")
+        raise UsageError(
+            f"no runs of EXP={args.exp!r}{'' if seed is None else f' SEED={seed}'} under {runs_root}; "
+            f"runs there: {_known(runs_root)}"
+        )
     if args.cluster not in ("auto", "local", "debug", "slurm"):
         raise UsageError(f"CLUSTER={args.cluster!r} is not one of auto, local, slurm, debug")
     if args.cluster == "slurm":
@@ -82,9 +86,11 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
                 from analysis.videos import q_values_for_checkpoint
 
                 q_values_for_checkpoint(results, spec, newest.step, protocol, ck.load_torch(newest, "model"))
-    print(f"{args.exp}: evaluated {report.evaluated} checkpoints ({report.episodes} episodes), "
-          f"{report.skipped_done} already done, {report.skipped_bad} failed verification; tables under "
-          f"{results}/episodes and {results}/summary, plots under {results}/plots")
+    print(
+        f"{args.exp}: evaluated {report.evaluated} checkpoints ({report.episodes} episodes), "
+        f"{report.skipped_done} already done, {report.skipped_bad} failed verification; tables under "
+        f"{results}/episodes and {results}/summary, plots under {results}/plots"
+    )
     return 0
 
 
@@ -125,8 +131,9 @@ def cmd_videos(args: argparse.Namespace) -> int:
         part = tables.partition_dir(results, "episodes", spec.name, spec.seed)
         steps = sorted(int(p.name.split("-")[1]) for p in part.glob(f"ckpt-*-{protocol.protocol_id}.parquet"))
         if not steps:
-            raise UsageError(f"{spec.name} seed {spec.seed}: nothing evaluated under this protocol; "
-                             "run make analyze first")
+            raise UsageError(
+                f"{spec.name} seed {spec.seed}: nothing evaluated under this protocol; run make analyze first"
+            )
         for step in steps:
             for path in videos_for_checkpoint(results, spec, step, protocol):
                 print(path)

@@ -54,23 +54,33 @@ def episodes_table(keys: dict[str, object], episodes: list[Episode], protocol: P
     n = len(episodes)
     cols = {k: [v] * n for k, v in keys.items()}
     cols.update(
-        episode=[e.episode for e in episodes], episode_seed=[e.episode_seed for e in episodes],
-        reward=[e.reward for e in episodes], length_steps=[e.length_steps for e in episodes],
-        terminated=[e.terminated for e in episodes], truncated=[e.truncated for e in episodes],
+        episode=[e.episode for e in episodes],
+        episode_seed=[e.episode_seed for e in episodes],
+        reward=[e.reward for e in episodes],
+        length_steps=[e.length_steps for e in episodes],
+        terminated=[e.terminated for e in episodes],
+        truncated=[e.truncated for e in episodes],
         actions=[np.asarray(e.actions, np.uint8).tobytes() for e in episodes],
     )
     return pa.table(cols, schema=tables.with_metadata(tables.EPISODES_SCHEMA, protocol))
 
 
 def summary_table(keys: dict[str, object], episodes: pa.Table, protocol: Protocol) -> pa.Table:
-    stats = tables.summarize_rewards(episodes["reward"].to_numpy(), episodes["truncated"].to_numpy(),
-                                     seed=int(keys["checkpoint_step"]))  # type: ignore[call-overload]
+    stats = tables.summarize_rewards(
+        episodes["reward"].to_numpy(), episodes["truncated"].to_numpy(), seed=int(keys["checkpoint_step"])
+    )  # type: ignore[call-overload]
     row = {**keys, **stats}
-    return pa.table({k: [v] for k, v in row.items()}, schema=tables.with_metadata(tables.SUMMARY_SCHEMA, protocol))
+    return pa.table(
+        {k: [v] for k, v in row.items()}, schema=tables.with_metadata(tables.SUMMARY_SCHEMA, protocol)
+    )
 
 
 def analyze(
-    runs_root: Path, results_root: Path, experiment: str, seed: int | None, protocol: Protocol,
+    runs_root: Path,
+    results_root: Path,
+    experiment: str,
+    seed: int | None,
+    protocol: Protocol,
     progress_bar: bool | None = None,
 ) -> AnalyzeReport:
     """Evaluate each verified checkpoint that has no summary row under ``protocol`` yet."""
@@ -90,32 +100,48 @@ def analyze(
                 log.warning("skipping checkpoint that fails verification: %s", e)
                 report.skipped_bad += 1
                 continue
-            summary_path = tables.partition_dir(results_root, "summary", spec.name, spec.seed) / tables.file_name(
-                c.step, protocol.protocol_id)
+            summary_path = tables.partition_dir(
+                results_root, "summary", spec.name, spec.seed
+            ) / tables.file_name(c.step, protocol.protocol_id)
             if summary_path.exists():
                 report.skipped_done += 1
                 continue
             todo.append((c, summary_path))
         for n, (c, summary_path) in enumerate(todo, start=1):
             keys = checkpoint_keys(spec, c, protocol)
-            episodes_path = tables.partition_dir(results_root, "episodes", spec.name, spec.seed) / tables.file_name(
-                c.step, protocol.protocol_id)
+            episodes_path = tables.partition_dir(
+                results_root, "episodes", spec.name, spec.seed
+            ) / tables.file_name(c.step, protocol.protocol_id)
             if not episodes_path.exists():
                 net, _ = load_network(spec, ck.load_torch(c, "model", device), device)
-                episodes = _evaluate_with_progress(spec, net, protocol, device, bar_on,
-                                                   f"{spec.name} seed {spec.seed} step {c.step} ({n}/{len(todo)})")
+                episodes = _evaluate_with_progress(
+                    spec,
+                    net,
+                    protocol,
+                    device,
+                    bar_on,
+                    f"{spec.name} seed {spec.seed} step {c.step} ({n}/{len(todo)})",
+                )
                 tables.write_once(episodes_table(keys, episodes, protocol), episodes_path)
             ep_table = pq.read_table(episodes_path)
             tables.write_once(summary_table(keys, ep_table, protocol), summary_path)
             rewards = ep_table["reward"].to_numpy()
-            log.info("%s seed %d step %d: mean %.1f min %.1f max %.1f over %d episodes", spec.name, spec.seed,
-                     c.step, rewards.mean(), rewards.min(), rewards.max(), rewards.size)
+            log.info(
+                "%s seed %d step %d: mean %.1f min %.1f max %.1f over %d episodes",
+                spec.name,
+                spec.seed,
+                c.step,
+                rewards.mean(),
+                rewards.min(),
+                rewards.max(),
+                rewards.size,
+            )
             report.evaluated += 1
             report.episodes += int(rewards.size)
     return report
 
 
-def _evaluate_with_progress(spec, net, protocol, device, bar_on: bool, label: str) -> list[Episode]:  # noqa: ANN001
+def _evaluate_with_progress(spec, net, protocol, device, bar_on: bool, label: str) -> list[Episode]:
     if bar_on:
         from tqdm import tqdm
 

@@ -21,10 +21,19 @@ from analysis import tables
 from analysis.protocol import human_normalized
 
 LITERATURE = {  # raw Breakout scores (Hessel et al. 2018, Table 2 of the paper)
-    "random": 1.7, "human": 30.5, "DQN": 385.5, "DDQN": 418.5, "Prioritized DQN": 381.5,
-    "Noisy DQN": 459.1, "A3C": 681.9,
+    "random": 1.7,
+    "human": 30.5,
+    "DQN": 385.5,
+    "DDQN": 418.5,
+    "Prioritized DQN": 381.5,
+    "Noisy DQN": 459.1,
+    "A3C": 681.9,
 }
-BUDGETS = {"steps": ("checkpoint_step", 1.0), "lives": ("training_lives", 1.0), "hours": ("train_wall_s", 1 / 3600)}
+BUDGETS = {
+    "steps": ("checkpoint_step", 1.0),
+    "lives": ("training_lives", 1.0),
+    "hours": ("train_wall_s", 1 / 3600),
+}
 
 
 def _bootstrap_ci(values: np.ndarray, seed: int = 0) -> tuple[float, float]:
@@ -43,8 +52,10 @@ def matched_budgets(summary: pa.Table, experiments: list[str], by: str) -> pa.Ta
             per.setdefault(r["experiment"], {}).setdefault(r["seed"], []).append(r)
     missing = [e for e in experiments if e not in per]
     if missing:
-        raise LookupError(f"no evaluated checkpoints of {', '.join(missing)} in the summary table "
-                          "(run make analyze EXP=... first)")
+        raise LookupError(
+            f"no evaluated checkpoints of {', '.join(missing)} in the summary table "
+            "(run make analyze EXP=... first)"
+        )
     first_seed = min(per[experiments[0]])
     grid = sorted({r[column] * scale for r in per[experiments[0]][first_seed]})
     out = []
@@ -64,10 +75,19 @@ def matched_budgets(summary: pa.Table, experiments: list[str], by: str) -> pa.Ta
             else:
                 lo, hi = picks[0]["reward_mean_ci_low"], picks[0]["reward_mean_ci_high"]
                 basis = f"episodes ({picks[0]['n_episodes']})"
-            out.append({"budget_by": by, "budget": float(budget), "experiment": exp,
-                        "checkpoint_steps": ",".join(str(p["checkpoint_step"]) for p in picks),
-                        "reward_mean": float(means.mean()), "ci_low": lo, "ci_high": hi,
-                        "n_seeds": len(picks), "basis": basis})
+            out.append(
+                {
+                    "budget_by": by,
+                    "budget": float(budget),
+                    "experiment": exp,
+                    "checkpoint_steps": ",".join(str(p["checkpoint_step"]) for p in picks),
+                    "reward_mean": float(means.mean()),
+                    "ci_low": lo,
+                    "ci_high": hi,
+                    "n_seeds": len(picks),
+                    "basis": basis,
+                }
+            )
     return pa.Table.from_pylist(out)
 
 
@@ -82,13 +102,31 @@ def against_literature(summary: pa.Table, experiments: list[str]) -> pa.Table:
         means = {s: float(np.mean(v)) for s, v in by_step.items()}
         final = max(means)
         best = max(means, key=lambda s: means[s])
-        out.append({"agent": f"{exp} (final, step {final})", "score": means[final],
-                    "human_normalized": human_normalized(means[final]), "note": "final checkpoint"})
-        out.append({"agent": f"{exp} (best, step {best})", "score": means[best],
-                    "human_normalized": human_normalized(means[best]), "note": "best checkpoint, selected after the fact"})
+        out.append(
+            {
+                "agent": f"{exp} (final, step {final})",
+                "score": means[final],
+                "human_normalized": human_normalized(means[final]),
+                "note": "final checkpoint",
+            }
+        )
+        out.append(
+            {
+                "agent": f"{exp} (best, step {best})",
+                "score": means[best],
+                "human_normalized": human_normalized(means[best]),
+                "note": "best checkpoint, selected after the fact",
+            }
+        )
     for name, score in LITERATURE.items():
-        out.append({"agent": name, "score": score, "human_normalized": human_normalized(score),
-                    "note": "literature (Hessel et al. 2018)"})
+        out.append(
+            {
+                "agent": name,
+                "score": score,
+                "human_normalized": human_normalized(score),
+                "note": "literature (Hessel et al. 2018)",
+            }
+        )
     return pa.Table.from_pylist(out)
 
 
@@ -101,7 +139,9 @@ def markdown_matched(table: pa.Table, experiments: list[str], by: str) -> str:
         cells = []
         for exp in experiments:
             r = next((x for x in rows if x["budget"] == b and x["experiment"] == exp), None)
-            cells.append("-" if r is None else f"{r['reward_mean']:.1f} [{r['ci_low']:.1f}, {r['ci_high']:.1f}]")
+            cells.append(
+                "-" if r is None else f"{r['reward_mean']:.1f} [{r['ci_low']:.1f}, {r['ci_high']:.1f}]"
+            )
         label = f"{b:.2f}" if by == "hours" else f"{int(b):,}"
         lines.append(f"| {label} | " + " | ".join(cells) + " |")
     bases = sorted({f"{r['experiment']}: {r['basis']}" for r in rows})
@@ -119,8 +159,11 @@ def markdown_literature(table: pa.Table) -> str:
 
 def write_all(out_dir: Path, name: str, table: pa.Table, markdown: str) -> None:
     out_dir.mkdir(parents=True, exist_ok=True)
-    for suffix, write in ((".parquet", lambda p: pq.write_table(table, p)), (".csv", lambda p: pacsv.write_csv(table, p)),
-                          (".md", lambda p: p.write_text(markdown + "\n"))):
+    for suffix, write in (
+        (".parquet", lambda p: pq.write_table(table, p)),
+        (".csv", lambda p: pacsv.write_csv(table, p)),
+        (".md", lambda p: p.write_text(markdown + "\n")),
+    ):
         final = out_dir / f"{name}{suffix}"
         tmp = out_dir / f".tmp-{name}{suffix}"
         write(tmp)

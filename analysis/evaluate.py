@@ -34,14 +34,18 @@ class Episode:
 def load_network(spec: ExperimentSpec, model_state: dict[str, Any], device: torch.device) -> tuple[Any, Any]:
     """The checkpoint's online network, in eval mode, and an env to learn its shapes from."""
     probe = make_env(spec.env.observation, 0, spec.env.noop_max, spec.env.frame_skip, spec.env.frame_stack)
-    net = build_q_network(spec.env.observation, probe.num_actions, probe.obs_shape, spec.agent.mlp_hidden_sizes)
+    net = build_q_network(
+        spec.env.observation, probe.num_actions, probe.obs_shape, spec.agent.mlp_hidden_sizes
+    )
     net.load_state_dict(model_state)
     return net.to(device).eval(), probe
 
 
 def make_eval_env(spec: ExperimentSpec, protocol: Protocol) -> Any:
     e = spec.env
-    return make_env(e.observation, 0, protocol.noop_max, e.frame_skip, e.frame_stack, protocol.max_episode_steps)
+    return make_env(
+        e.observation, 0, protocol.noop_max, e.frame_skip, e.frame_stack, protocol.max_episode_steps
+    )
 
 
 def evaluate(
@@ -99,9 +103,13 @@ def evaluate(
 
 
 def replay_episode(
-    spec: ExperimentSpec, protocol: Protocol, episode_seed: int, actions: list[int],
+    spec: ExperimentSpec,
+    protocol: Protocol,
+    episode_seed: int,
+    actions: list[int],
     on_frame: Callable[[np.ndarray], None] | None = None,
-    net: torch.nn.Module | None = None, on_q: Callable[[np.ndarray], None] | None = None,
+    net: torch.nn.Module | None = None,
+    on_q: Callable[[np.ndarray], None] | None = None,
 ) -> float:
     """Re-play a logged episode from its seed and actions (no network needed); returns the
     reward, which must equal the logged one. ``on_frame`` gets each RGB screen, ``on_q`` the

@@ -8,11 +8,11 @@ from pathlib import Path
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-import pyarrow as pa  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
+import pyarrow as pa
 
-from analysis.protocol import HUMAN_SCORE, RANDOM_SCORE  # noqa: E402
+from analysis.protocol import HUMAN_SCORE, RANDOM_SCORE
 
 DQN_SCORE = 385.5
 X_AXES = {"steps": ("checkpoint_step", "agent steps"), "lives": ("training_lives", "training lives")}
@@ -35,9 +35,14 @@ def _curve(summary: pa.Table, experiment: str, column: str) -> dict[str, np.ndar
         by_x.setdefault(r[column], []).append(r)
     xs = np.array(sorted(by_x))
     pick = lambda key, f: np.array([f([r[key] for r in by_x[x]]) for x in xs])  # noqa: E731
-    return {"x": xs, "mean": pick("reward_mean", np.mean), "min": pick("reward_min", np.min),
-            "max": pick("reward_max", np.max), "lo": pick("reward_mean_ci_low", np.mean),
-            "hi": pick("reward_mean_ci_high", np.mean)}
+    return {
+        "x": xs,
+        "mean": pick("reward_mean", np.mean),
+        "min": pick("reward_min", np.min),
+        "max": pick("reward_max", np.max),
+        "lo": pick("reward_mean_ci_low", np.mean),
+        "hi": pick("reward_mean_ci_high", np.mean),
+    }
 
 
 def learning_curves(summary: pa.Table, experiment: str, out_dir: Path) -> list[Path]:
@@ -51,7 +56,9 @@ def learning_curves(summary: pa.Table, experiment: str, out_dir: Path) -> list[P
         ax.fill_between(c["x"], c["lo"], c["hi"], alpha=0.35, label="95% CI of the mean")
         ax.plot(c["x"], c["mean"], marker="o", label="mean")
         _reference_lines(ax, float(c["max"].max()))
-        ax.set(xlabel=label, ylabel="evaluation reward (whole game)", title=f"{experiment}: evaluation reward")
+        ax.set(
+            xlabel=label, ylabel="evaluation reward (whole game)", title=f"{experiment}: evaluation reward"
+        )
         ax.legend(fontsize=8)
         path = out_dir / f"learning-curve-{experiment}-by-{axis}.png"
         fig.tight_layout()

@@ -33,37 +33,46 @@ KEY_FIELDS = [
     pa.field("checkpoint_sha256", pa.string(), nullable=False),
     pa.field("protocol_id", pa.string(), nullable=False),
 ]
-EPISODES_SCHEMA = pa.schema([
-    *KEY_FIELDS,
-    pa.field("episode", pa.int32(), nullable=False),
-    pa.field("episode_seed", pa.int64(), nullable=False),
-    pa.field("reward", pa.float64(), nullable=False),
-    pa.field("length_steps", pa.int32(), nullable=False),
-    pa.field("terminated", pa.bool_(), nullable=False),
-    pa.field("truncated", pa.bool_(), nullable=False),
-    pa.field("actions", pa.binary(), nullable=False),  # uint8 per step: replays the episode
-])
-SUMMARY_SCHEMA = pa.schema([
-    *KEY_FIELDS,
-    pa.field("n_episodes", pa.int32(), nullable=False),
-    pa.field("reward_mean", pa.float64(), nullable=False),
-    pa.field("reward_min", pa.float64(), nullable=False),
-    pa.field("reward_max", pa.float64(), nullable=False),
-    pa.field("reward_std", pa.float64(), nullable=False),
-    pa.field("reward_median", pa.float64(), nullable=False),
-    pa.field("reward_iqm", pa.float64(), nullable=False),
-    pa.field("reward_mean_ci_low", pa.float64(), nullable=False),
-    pa.field("reward_mean_ci_high", pa.float64(), nullable=False),
-    pa.field("n_truncated", pa.int32(), nullable=False),
-    pa.field("human_normalized_mean", pa.float64(), nullable=False),
-])
+EPISODES_SCHEMA = pa.schema(
+    [
+        *KEY_FIELDS,
+        pa.field("episode", pa.int32(), nullable=False),
+        pa.field("episode_seed", pa.int64(), nullable=False),
+        pa.field("reward", pa.float64(), nullable=False),
+        pa.field("length_steps", pa.int32(), nullable=False),
+        pa.field("terminated", pa.bool_(), nullable=False),
+        pa.field("truncated", pa.bool_(), nullable=False),
+        pa.field("actions", pa.binary(), nullable=False),  # uint8 per step: replays the episode
+    ]
+)
+SUMMARY_SCHEMA = pa.schema(
+    [
+        *KEY_FIELDS,
+        pa.field("n_episodes", pa.int32(), nullable=False),
+        pa.field("reward_mean", pa.float64(), nullable=False),
+        pa.field("reward_min", pa.float64(), nullable=False),
+        pa.field("reward_max", pa.float64(), nullable=False),
+        pa.field("reward_std", pa.float64(), nullable=False),
+        pa.field("reward_median", pa.float64(), nullable=False),
+        pa.field("reward_iqm", pa.float64(), nullable=False),
+        pa.field("reward_mean_ci_low", pa.float64(), nullable=False),
+        pa.field("reward_mean_ci_high", pa.float64(), nullable=False),
+        pa.field("n_truncated", pa.int32(), nullable=False),
+        pa.field("human_normalized_mean", pa.float64(), nullable=False),
+    ]
+)
 PARTITIONING = ds.partitioning(pa.schema([("experiment", pa.string()), ("seed", pa.int32())]), flavor="hive")
 
 
 def code_version() -> str:
     try:
-        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                             cwd=Path(__file__).parent, timeout=10)
+        out = subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"],
+            capture_output=True,
+            text=True,
+            cwd=Path(__file__).parent,
+            timeout=10,
+        )
         return out.stdout.strip() or "unknown"
     except (OSError, subprocess.TimeoutExpired):
         return "unknown"
@@ -125,7 +134,11 @@ def read(root: Path, table: str) -> pa.Table:
     path = root / table
     if not path.is_dir() or not any(path.rglob("*.parquet")):
         schema = EPISODES_SCHEMA if table == "episodes" else SUMMARY_SCHEMA
-        return pa.table({f.name: pa.array([], f.type) for f in schema}).append_column(
-            "experiment", pa.array([], pa.string())).append_column("seed", pa.array([], pa.int32()))
-    return ds.dataset(path, format="parquet", partitioning=PARTITIONING,
-                      exclude_invalid_files=False).to_table()
+        return (
+            pa.table({f.name: pa.array([], f.type) for f in schema})
+            .append_column("experiment", pa.array([], pa.string()))
+            .append_column("seed", pa.array([], pa.int32()))
+        )
+    return ds.dataset(
+        path, format="parquet", partitioning=PARTITIONING, exclude_invalid_files=False
+    ).to_table()

@@ -52,16 +52,21 @@ def render_episode(spec: ExperimentSpec, protocol: Protocol, row: dict, path: Pa
     return path
 
 
-def best_and_median(results_root: Path, spec: ExperimentSpec, step: int, protocol: Protocol) -> dict[str, dict]:
+def best_and_median(
+    results_root: Path, spec: ExperimentSpec, step: int, protocol: Protocol
+) -> dict[str, dict]:
     path = tables.partition_dir(results_root, "episodes", spec.name, spec.seed) / tables.file_name(
-        step, protocol.protocol_id)
+        step, protocol.protocol_id
+    )
     t = pq.read_table(path)
     order = pc.sort_indices(t, sort_keys=[("reward", "ascending"), ("episode", "ascending")]).to_pylist()
     rows = t.take(order).to_pylist()
     return {"best": rows[-1], "median": rows[len(rows) // 2]}
 
 
-def videos_for_checkpoint(results_root: Path, spec: ExperimentSpec, step: int, protocol: Protocol) -> list[Path]:
+def videos_for_checkpoint(
+    results_root: Path, spec: ExperimentSpec, step: int, protocol: Protocol
+) -> list[Path]:
     out = results_root / "videos" / spec.name / f"seed-{spec.seed}"
     paths = []
     for which, row in best_and_median(results_root, spec, step, protocol).items():
@@ -70,8 +75,9 @@ def videos_for_checkpoint(results_root: Path, spec: ExperimentSpec, step: int, p
     return paths
 
 
-def q_values_for_checkpoint(results_root: Path, spec: ExperimentSpec, step: int, protocol: Protocol,
-                            model_state: dict) -> Path:
+def q_values_for_checkpoint(
+    results_root: Path, spec: ExperimentSpec, step: int, protocol: Protocol, model_state: dict
+) -> Path:
     """Q-values of each action along the checkpoint's best episode (the paper's Figure 4)."""
     row = best_and_median(results_root, spec, step, protocol)["best"]
     net, _ = load_network(spec, model_state, torch.device("cpu"))
@@ -79,5 +85,7 @@ def q_values_for_checkpoint(results_root: Path, spec: ExperimentSpec, step: int,
     actions = np.frombuffer(row["actions"], dtype=np.uint8).tolist()
     replay_episode(spec, protocol, row["episode_seed"], actions, net=net, on_q=qs.append)
     path = results_root / "plots" / f"q-values-{spec.name}-seed-{spec.seed}-step-{step:010d}.png"
-    title = f"{spec.name} seed {spec.seed}, step {step}: episode {row['episode']} (reward {row['reward']:.0f})"
+    title = (
+        f"{spec.name} seed {spec.seed}, step {step}: episode {row['episode']} (reward {row['reward']:.0f})"
+    )
     return q_values_plot(np.stack(qs), ACTION_NAMES.get(spec.env.observation, []), title, path)

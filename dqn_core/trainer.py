@@ -110,6 +110,8 @@ def train(
     device = pick_device(spec.agent.device)
     sch, ck = spec.schedule, spec.checkpoint
     run.checkpoints.mkdir(parents=True, exist_ok=True)
+    if not run.spec_path.exists():  # the job layer writes it first; a direct call writes it here
+        atomic_write_text(run.spec_path, spec.to_json())
     ckpt_io.clean_temporaries(run.checkpoints)
 
     pieces = build(spec, device)

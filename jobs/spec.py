@@ -6,6 +6,7 @@ spec is written to ``spec.json`` in the run folder before anything else happens.
 
 from __future__ import annotations
 
+import json
 from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
@@ -118,6 +119,10 @@ class ExperimentSpec(_Frozen):
     checkpoint: CheckpointSpec = Field(default_factory=CheckpointSpec)
     resources: ResourcesSpec = Field(default_factory=ResourcesSpec)
     fault: FaultSpec = Field(default_factory=FaultSpec)
+
+    def to_json(self) -> str:
+        """The canonical ``spec.json`` text (sorted keys, so equal specs give equal files)."""
+        return json.dumps(self.model_dump(mode="json"), indent=2, sort_keys=True) + "\n"
 
     @model_validator(mode="after")
     def _consistent(self) -> ExperimentSpec:

@@ -43,10 +43,6 @@ def resolve_cluster(cluster: str) -> str:
     return cluster
 
 
-def spec_json(spec: ExperimentSpec) -> str:
-    return json.dumps(spec.model_dump(mode="json"), indent=2, sort_keys=True) + "\n"
-
-
 def check_run_folder(spec: ExperimentSpec, runs_root: Path) -> tuple[RunFolder, bool]:
     """The run folder of ``spec`` and whether it has already finished. Refuses (SpecError) a
     folder whose spec.json differs: one run folder, one spec. Writes nothing."""
@@ -128,7 +124,7 @@ def submit(specs: list[ExperimentSpec], runs_root: Path, cluster: str) -> list[S
     for spec, run in zip(specs, runs, strict=True):
         run.root.mkdir(parents=True, exist_ok=True)
         if not run.spec_path.exists():
-            atomic_write_text(run.spec_path, spec_json(spec))
+            atomic_write_text(run.spec_path, spec.to_json())
     jobs_: list[Any] = []
     detach = _detached_stdio(logs / "controller.log") if cluster == "local" else contextlib.nullcontext()
     with detach:
@@ -148,8 +144,9 @@ def submit(specs: list[ExperimentSpec], runs_root: Path, cluster: str) -> list[S
     return out
 
 
-def submit_analysis(argv: list[str], runs_root: Path, experiment: str, seed: int | None,
-                    wait: bool) -> list[tuple[str, str]]:
+def submit_analysis(
+    argv: list[str], runs_root: Path, experiment: str, seed: int | None, wait: bool
+) -> list[tuple[str, str]]:
     """Run ``python -m analysis <argv>`` as one SLURM job (its resources from the run's spec),
     so checkpoints are evaluated on the cluster; returns (job id, log path)."""
     specs = sorted(runs_root.glob(f"{experiment}/seed-*/spec.json"))

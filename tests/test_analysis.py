@@ -1,0 +1,159 @@
+"""The analysis stage on the checkpoints of a real smoke run."""
+
+import shutil
+import threading
+from pathlib import Path
+
+import numpy as np
+import pyarrow.dataset as ds
+import pyarrow.parquet as pq
+import pytest
+import torch
+
+from analysis import tables
+from analysis.analyze import analyze
+from analysis.compare import compare
+from analysis.evaluate import evaluate, load_network
+from analysis.protocol import Protocol
+from analysis.videos import videos_for_checkpoint
+from dqn_core import checkpoint as ck
+from dqn_core.run_folder import RunFolder
+from dqn_core.trainer import train
+from tests.conftest import small_spec
+
+PROTOCOL = Protocol(episodes=6, max_episode_steps=3_000, parallel_games=3)
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("runs")
+    spec = small_spec("smoke-ram")
+    train(spec, RunFolder.of(root, spec.name, spec.seed))
+    return root
+
+
+def test_rows_stats_and_hive_layout(runs, tmp_path):
+    report = analyze(runs, tmp_path, "smoke-ram", None, PROTOCOL)
+    assert (report.evaluated, report.episodes) == (3, 18)
+    episodes = ds.dataset(tmp_path / "episodes", partitioning="hive").to_table()
+    summary = ds.dataset(tmp_path / "summary", partitioning="hive").to_table()
+    assert episodes.num_rows == 3 * 6 and summary.num_rows == 3
+    for row in summary.to_pylist():
+        assert row["reward_min"] <= row["reward_mean"] <= row["reward_max"]
+        assert row["reward_mean_ci_low"] <= row["reward_mean"] <= row["reward_mean_ci_high"]
+        assert row["experiment"] == "smoke-ram" and row["seed"] == 0 and row["n_episodes"] == 6
+        assert row["checkpoint_frames"] == 4 * row["checkpoint_step"]
+    assert sorted(summary["checkpoint_step"].to_pylist()) == [1000, 2000, 3000]
+    meta = pq.read_schema(next((tmp_path / "summary").rglob("*.parquet"))).metadata
+    assert PROTOCOL.protocol_id.encode() in meta[b"protocol"] and b"code_version" in meta
+    cols = set(episodes.column_names)
+    assert {
+        "checkpoint_step",
+        "training_lives",
+        "train_wall_s",
+        "checkpoint_sha256",
+        "protocol_id",
+        "episode",
+        "episode_seed",
+        "reward",
+        "length_steps",
+        "terminated",
+        "truncated",
+    } <= cols
+
+
+def test_same_seeds_same_rewards_and_rerun_is_idempotent(runs, tmp_path):
+    analyze(runs, tmp_path / "a", "smoke-ram", None, PROTOCOL)
+    analyze(runs, tmp_path / "b", "smoke-ram", None, PROTOCOL)
+    a = tables.read(tmp_path / "a", "episodes").sort_by(
+        [("checkpoint_step", "ascending"), ("episode", "ascending")]
+    )
+    b = tables.read(tmp_path / "b", "episodes").sort_by(
+        [("checkpoint_step", "ascending"), ("episode", "ascending")]
+    )
+    assert a["reward"].to_pylist() == b["reward"].to_pylist()
+    assert a["actions"].to_pylist() == b["actions"].to_pylist()
+    files = sorted((tmp_path / "a").rglob("*"))
+    again = analyze(runs, tmp_path / "a", "smoke-ram", None, PROTOCOL)
+    assert (again.evaluated, again.skipped_done) == (0, 3)
+    assert sorted((tmp_path / "a").rglob("*")) == files
+
+
+def test_batched_evaluation_equals_one_game_at_a_time(runs):
+    spec = small_spec("smoke-ram")
+    c = ck.verify(RunFolder.of(runs, spec.name, 0).checkpoint_dir(1000))
+    net, _ = load_network(spec, ck.load_torch(c, "model"), torch.device("cpu"))
+    batched = evaluate(spec, net, PROTOCOL, torch.device("cpu"), parallel_games=3)
+    single = evaluate(spec, net, PROTOCOL, torch.device("cpu"), parallel_games=1)
+    assert [e.reward for e in batched] == [e.reward for e in single]
+    assert [e.actions for e in batched] == [e.actions for e in single]
+
+
+def test_new_checkpoint_adds_only_its_rows_and_corrupt_one_is_skipped(runs, tmp_path, caplog):
+    copy = tmp_path / "runs"
+    shutil.copytree(runs, copy)
+    checkpoints = copy / "smoke-ram" / "seed-0" / "checkpoints"
+    shutil.rmtree(checkpoints / "step-0000003000")
+    analyze(copy, tmp_path / "res", "smoke-ram", None, PROTOCOL)
+    shutil.copytree(
+        runs / "smoke-ram" / "seed-0" / "checkpoints" / "step-0000003000", checkpoints / "step-0000003000"
+    )
+    model = checkpoints / "step-0000002000" / "model.pt"
+    raw = bytearray(model.read_bytes())
+    raw[100] ^= 0x01
+    model.write_bytes(bytes(raw))  # an evaluated checkpoint that no longer verifies: reported, not re-read
+    report = analyze(copy, tmp_path / "res", "smoke-ram", None, PROTOCOL)
+    assert (report.evaluated, report.skipped_done, report.skipped_bad) == (1, 1, 1)
+    assert "fails its sha256 check" in caplog.text
+    assert tables.read(tmp_path / "res", "summary").num_rows == 3
+
+
+def test_killed_write_leaves_no_partial_table(runs, tmp_path, monkeypatch):
+    def torn_write(table, where, **kwargs):
+        Path(where).write_bytes(b"PAR1 half a file")
+        raise KeyboardInterrupt  # the process dies mid-write
+
+    monkeypatch.setattr(tables.pq, "write_table", torn_write)
+    with pytest.raises(KeyboardInterrupt):
+        analyze(runs, tmp_path, "smoke-ram", None, PROTOCOL)
+    assert not list(tmp_path.rglob("*.parquet"))
+    # a temporary left by a kill -9 is ignored by readers
+    part = tables.partition_dir(tmp_path, "summary", "smoke-ram", 0)
+    part.mkdir(parents=True, exist_ok=True)
+    (part / ".tmp-deadbeef").write_bytes(b"PAR1 torn")
+    monkeypatch.undo()
+    analyze(runs, tmp_path, "smoke-ram", None, PROTOCOL)
+    assert ds.dataset(tmp_path / "summary", partitioning="hive").to_table().num_rows == 3
+
+
+def test_two_analyses_at_once_do_not_duplicate_rows(runs, tmp_path):
+    threads = [
+        threading.Thread(target=analyze, args=(runs, tmp_path, "smoke-ram", None, PROTOCOL)) for _ in range(2)
+    ]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    summary = tables.read(tmp_path, "summary")
+    assert summary.num_rows == 3
+    assert tables.read(tmp_path, "episodes").num_rows == 18
+
+
+def test_compare_reads_only_parquet_and_videos_replay_exactly(runs, tmp_path):
+    analyze(runs, tmp_path, "smoke-ram", None, PROTOCOL)
+    shutil.copytree(tmp_path / "summary", tmp_path / "only" / "summary")  # no runs, no checkpoints
+    md = compare(tmp_path / "only", ["smoke-ram"], "lives")
+    assert "| training lives | smoke-ram |" in md and "episodes (6)" in md
+    assert "DQN | 385.5" in md and "selected after the fact" in md
+    for suffix in ("parquet", "csv", "md"):
+        assert (tmp_path / "only" / "compare" / f"by-lives.{suffix}").exists()
+    spec = small_spec("smoke-ram")
+    paths = videos_for_checkpoint(tmp_path, spec, 3000, PROTOCOL)  # raises if a replay earns another reward
+    assert len(paths) == 2 and all(p.stat().st_size > 1000 for p in paths)
+
+
+def test_summary_statistics_by_hand():
+    stats = tables.summarize_rewards(np.array([0.0, 1.0, 2.0, 3.0, 14.0]), np.array([False] * 4 + [True]))
+    assert stats["reward_mean"] == 4.0 and stats["reward_median"] == 2.0
+    assert stats["reward_iqm"] == 2.0 and stats["n_truncated"] == 1
+    assert stats["human_normalized_mean"] == pytest.approx((4.0 - 1.7) / (30.5 - 1.7))
