@@ -66,10 +66,16 @@ def pick_device(choice: str) -> torch.device:
     return torch.device("cpu")
 
 
+def threads_for(spec: ExperimentSpec) -> int:
+    """``agent.torch_threads``, else the job's CPUs capped by the cores this process may use."""
+    return spec.agent.torch_threads or max(1, min(spec.resources.cpus, len(os.sched_getaffinity(0))))
+
+
 def configure_torch(spec: ExperimentSpec) -> None:
-    """Seed torch and choose deterministic kernels before any network exists."""
-    if spec.agent.torch_threads:
-        torch.set_num_threads(spec.agent.torch_threads)
+    """Seed torch, fix its thread count and choose deterministic kernels before any network
+    exists. The thread count is set every time (CPU reductions depend on it), so a resumed
+    attempt computes exactly like the first one on the same kind of machine."""
+    torch.set_num_threads(threads_for(spec))
     if spec.agent.deterministic:
         os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
         torch.use_deterministic_algorithms(True)

@@ -48,7 +48,7 @@ class AgentSpec(_Frozen):
         True, description="Deterministic torch kernels, so a resumed run equals an uninterrupted one."
     )
     torch_threads: int | None = Field(
-        None, ge=1, description="CPU threads for torch (None: torch's default)."
+        None, ge=1, description="CPU threads for torch (None: resources.cpus, capped by the usable cores)."
     )
 
 
@@ -143,6 +143,13 @@ class ExperimentSpec(_Frozen):
             )
         if self.agent.epsilon_end > self.agent.epsilon_start:
             raise ValueError("agent.epsilon_end must be at most agent.epsilon_start")
+        res = self.resources
+        if res.time_limit_min * 60 <= res.warning_lead_s:
+            raise ValueError(
+                f"resources.time_limit_min ({res.time_limit_min} min) must be longer than "
+                f"resources.warning_lead_s ({res.warning_lead_s} s): the warning would come "
+                "before the job started"
+            )
         if self.env.observation == "image" and r.capacity <= self.env.frame_stack:
             raise ValueError(f"replay.capacity must exceed env.frame_stack ({self.env.frame_stack})")
         return self

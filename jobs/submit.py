@@ -7,6 +7,7 @@ import contextlib
 import json
 import os
 import shutil
+import subprocess
 import sys
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -66,6 +67,22 @@ def _diff(a: Any, b: Any, prefix: str = "") -> Iterator[str]:
             yield from _diff(a.get(k), b.get(k), f"{prefix}{k}.")
     elif a != b:
         yield prefix.rstrip(".")
+
+
+def check_cluster_fit(spec: ExperimentSpec, cluster: str) -> None:
+    """Refuse, before anything is submitted, a spec the cluster cannot run."""
+    if cluster != "slurm" or spec.resources.partition is None:
+        return
+    try:
+        out = subprocess.run(["sinfo", "-h", "-o", "%P"], capture_output=True, text=True, timeout=30)
+    except (OSError, subprocess.TimeoutExpired):
+        return  # cannot ask; sbatch will say
+    partitions = sorted({p.strip().rstrip("*") for p in out.stdout.split() if p.strip()})
+    if partitions and spec.resources.partition not in partitions:
+        raise SpecError(
+            f"resources.partition: {spec.resources.partition!r} is not a partition of this cluster; "
+            f"sinfo lists: {', '.join(partitions)}"
+        )
 
 
 def make_executor(spec: ExperimentSpec, cluster: str, folder: Path) -> submitit.Executor:

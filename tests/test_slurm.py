@@ -105,3 +105,32 @@ def test_a_job_that_crashes_once_recovers(tmp_path):
     out = submit(runs, "fault.crash_at_step=1200 fault.crash_attempts=1", wait=True)
     assert out.returncode == 0, out.stdout + out.stderr
     assert ends(runs / "smoke-ram" / "seed-0") == ["crash", "finished"]
+
+
+def test_seeds_make_one_job_array_with_a_run_folder_each(tmp_path):
+    runs = tmp_path / "runs"
+    out = make("submit", "EXP=smoke-ram", "CLUSTER=slurm", "SEEDS=0-1", "WAIT=1", f"RUNS={runs}", timeout=600)
+    assert out.returncode == 0, out.stdout + out.stderr
+    ids = [json.loads((runs / "smoke-ram" / f"seed-{s}" / "job.json").read_text())["job_id"] for s in (0, 1)]
+    assert ids[0].split("_")[0] == ids[1].split("_")[0] and ids[0] != ids[1]  # one array, two tasks
+    for s in (0, 1):
+        assert ends(runs / "smoke-ram" / f"seed-{s}") == ["finished"]
+        assert json.loads((runs / "smoke-ram" / f"seed-{s}" / "spec.json").read_text())["seed"] == s
+
+
+def test_a_spec_the_cluster_cannot_run_is_refused_before_submission(tmp_path):
+    runs = tmp_path / "runs"
+    out = make(
+        "submit", "EXP=smoke-ram", "CLUSTER=slurm", f"RUNS={runs}", "OVERRIDES=resources.partition=gpu-huge"
+    )
+    assert out.returncode != 0 and "resources.partition: 'gpu-huge' is not a partition" in out.stderr
+    assert "sinfo lists: debug" in out.stderr
+    out = make(
+        "submit",
+        "EXP=smoke-ram",
+        "CLUSTER=slurm",
+        f"RUNS={runs}",
+        "OVERRIDES=resources.time_limit_min=1 resources.warning_lead_s=120",
+    )
+    assert out.returncode != 0 and "resources.time_limit_min (1 min) must be longer" in out.stderr
+    assert not runs.exists()
