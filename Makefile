@@ -26,7 +26,7 @@ PYTEST_ARGS ?=
 WAIT_FLAG := $(if $(filter 1 yes true,$(WAIT)),--wait)
 RUN_ARGS := --runs "$(RUNS)" $(if $(EXP),--exp "$(EXP)") $(if $(SEED),--seed "$(SEED)")
 
-.PHONY: help venv submit status logs cancel test lint slurm-up analyze compare videos
+.PHONY: help venv submit status logs cancel test lint slurm-up analyze compare videos bench
 
 help:
 	@echo "make submit EXP=<experiment> [SEED=n | SEEDS=0-4] [OVERRIDES='a.b=v ...'] [CLUSTER=auto|local|slurm|debug] [WAIT=1] [RUNS=runs/]"
@@ -73,3 +73,6 @@ compare: venv
 videos: venv
 	@$(PY) -m analysis videos $(RUN_ARGS) --results "$(RESULTS)" --episodes "$(EPISODES)" \
 		$(if $(MAX_EPISODE_STEPS),--max-episode-steps "$(MAX_EPISODE_STEPS)")
+
+bench: venv
+	$(PY) -m bench
