@@ -49,9 +49,9 @@ def cmd_submit(args: argparse.Namespace) -> int:
         if not seeds:
             raise SpecError(f"SEED={args.seed!r}: expected a non-negative integer")
     specs = [load_experiment(args.exp, seed, overrides) for seed in seeds]
-    for spec in specs:
-        sub.check_cluster_fit(spec, cluster)
     runs_root = Path(args.runs)
+    for spec in specs:
+        sub.check_cluster_fit(spec, cluster, runs_root)
     pending = []
     for spec in specs:
         run, finished = sub.check_run_folder(spec, runs_root)

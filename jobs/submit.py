@@ -19,6 +19,7 @@ import submitit
 from dqn_core import checkpoint as ckpt_io
 from dqn_core.metrics import atomic_write_text
 from dqn_core.run_folder import RunFolder
+from dqn_core.schedules import checkpoint_steps
 from jobs.catalogue import SpecError
 from jobs.job import TrainingJob
 from jobs.spec import ExperimentSpec
@@ -69,9 +70,12 @@ def _diff(a: Any, b: Any, prefix: str = "") -> Iterator[str]:
         yield prefix.rstrip(".")
 
 
-def check_cluster_fit(spec: ExperimentSpec, cluster: str) -> None:
+def check_cluster_fit(spec: ExperimentSpec, cluster: str, runs_root: Path) -> None:
     """Refuse, before anything is submitted, a spec the cluster cannot run."""
-    if cluster != "slurm" or spec.resources.partition is None:
+    if cluster != "slurm":
+        return
+    _check_checkpoint_reachable(spec, runs_root)
+    if spec.resources.partition is None:
         return
     try:
         out = subprocess.run(["sinfo", "-h", "-o", "%P"], capture_output=True, text=True, timeout=30)
@@ -82,6 +86,37 @@ def check_cluster_fit(spec: ExperimentSpec, cluster: str) -> None:
         raise SpecError(
             f"resources.partition: {spec.resources.partition!r} is not a partition of this cluster; "
             f"sinfo lists: {', '.join(partitions)}"
+        )
+
+
+def _check_checkpoint_reachable(spec: ExperimentSpec, runs_root: Path) -> None:
+    """With the speed this run measured before, can one attempt reach its next checkpoint? (A
+    warning before the limit still checkpoints, so this guards against attempts that would
+    spend their whole time limit between warnings without ever reaching a planned one.)"""
+    run = RunFolder.of(runs_root, spec.name, spec.seed)
+    try:
+        measured = json.loads(run.progress.read_text())
+        steps_per_s, step = float(measured["steps_per_s"]), int(measured["step"])
+    except (FileNotFoundError, ValueError, KeyError):
+        return  # never ran: no speed to judge by
+    c = spec.checkpoint
+    planned = [
+        s
+        for s in checkpoint_steps(
+            spec.schedule.total_steps, c.dense_every_steps, c.dense_until_steps, c.sparse_every_steps
+        )
+        if s > step
+    ]
+    if not planned or steps_per_s <= 0:
+        return
+    usable_s = spec.resources.time_limit_min * 60 - spec.resources.warning_lead_s
+    gaps = [b - a for a, b in zip([step, *planned], planned, strict=False)]
+    if max(gaps) / steps_per_s > usable_s:
+        raise SpecError(
+            f"resources.time_limit_min ({spec.resources.time_limit_min} min): at the "
+            f"{steps_per_s:.0f} steps/s this run measured, a checkpoint interval of {max(gaps)} steps takes "
+            f"{max(gaps) / steps_per_s / 60:.0f} min, longer than one attempt; raise the time limit or "
+            "lower checkpoint.*_every_steps"
         )
 
 

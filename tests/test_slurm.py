@@ -134,3 +134,37 @@ def test_a_spec_the_cluster_cannot_run_is_refused_before_submission(tmp_path):
     )
     assert out.returncode != 0 and "resources.time_limit_min (1 min) must be longer" in out.stderr
     assert not runs.exists()
+
+
+def test_an_interval_the_time_limit_cannot_reach_is_refused(tmp_path):
+    runs = tmp_path / "runs"
+    run = runs / "smoke-ram" / "seed-0"
+    run.mkdir(parents=True)
+    (run / "progress.json").write_text(
+        json.dumps({"step": 1000, "steps_per_s": 1.0})
+    )  # a slow earlier attempt
+    out = make(
+        "submit", "EXP=smoke-ram", "CLUSTER=slurm", f"RUNS={runs}", "OVERRIDES=resources.time_limit_min=5"
+    )
+    assert out.returncode != 0 and "a checkpoint interval of 1000 steps takes 17 min" in out.stderr
+    assert sorted(p.name for p in run.iterdir()) == ["progress.json"]
+
+
+def test_analysis_runs_as_a_slurm_job(tmp_path):
+    runs, results = tmp_path / "runs", tmp_path / "results"
+    assert submit(runs, wait=True).returncode == 0
+    out = make(
+        "analyze",
+        "EXP=smoke-ram",
+        "CLUSTER=slurm",
+        "WAIT=1",
+        f"RUNS={runs}",
+        f"RESULTS={results}",
+        "EPISODES=4",
+        "MAX_EPISODE_STEPS=2000",
+        timeout=600,
+    )
+    assert out.returncode == 0 and "submitted analysis job" in out.stdout, out.stdout + out.stderr
+    import pyarrow.dataset as ds
+
+    assert ds.dataset(results / "summary", partitioning="hive").to_table().num_rows == 3
