@@ -167,25 +167,44 @@ def _detached_stdio(log_path: Path) -> Iterator[None]:
                 os.close(copy)
 
 
+def _topmost_missing(path: Path) -> Path:
+    """The highest folder of ``path`` that does not exist yet (what a mkdir -p would create)."""
+    while not path.parent.exists():
+        path = path.parent
+    return path
+
+
 def submit(specs: list[ExperimentSpec], runs_root: Path, cluster: str) -> list[Submitted]:
     """Write each run's spec.json, then submit all runs (one job array when several)."""
     runs = [check_run_folder(spec, runs_root)[0] for spec in specs]
     # one submitit folder per submission: a job array shares it
     logs = runs[0].logs if len(runs) == 1 else runs_root / specs[0].name / "array-logs"
     executor = make_executor(specs[0], cluster, logs / "%j")
+    created = {_topmost_missing(run.root) for run in runs if not run.root.exists()}
+    if len(runs) > 1 and not logs.exists():
+        created.add(_topmost_missing(logs))
     for spec, run in zip(specs, runs, strict=True):
         run.root.mkdir(parents=True, exist_ok=True)
         if not run.spec_path.exists():
             atomic_write_text(run.spec_path, spec.to_json())
     jobs_: list[Any] = []
     detach = _detached_stdio(logs / "controller.log") if cluster == "local" else contextlib.nullcontext()
-    with detach:
-        if len(specs) == 1:
-            jobs_.append(executor.submit(TrainingJob(specs[0], str(runs_root))))
-        else:
-            with executor.batch():
-                for spec in specs:
-                    jobs_.append(executor.submit(TrainingJob(spec, str(runs_root))))
+    try:
+        with detach:
+            if len(specs) == 1:
+                jobs_.append(executor.submit(TrainingJob(specs[0], str(runs_root))))
+            else:
+                with executor.batch():
+                    for spec in specs:
+                        jobs_.append(executor.submit(TrainingJob(spec, str(runs_root))))
+    except submitit.core.utils.FailedJobError as e:
+        for root in created:  # nothing was submitted: leave nothing behind
+            shutil.rmtree(root, ignore_errors=True)
+        reason = " ".join(str(e).split())
+        raise SpecError(
+            f"{cluster} refused the job: {reason} (check resources.*: e.g. resources.gpus=0 on a cluster "
+            "without GPUs, resources.partition, resources.mem_gb)"
+        ) from None
     out = []
     for spec, run, job in zip(specs, runs, jobs_, strict=True):
         atomic_write_text(

@@ -168,3 +168,10 @@ def test_analysis_runs_as_a_slurm_job(tmp_path):
     import pyarrow.dataset as ds
 
     assert ds.dataset(results / "summary", partitioning="hive").to_table().num_rows == 3
+
+
+def test_a_job_sbatch_refuses_leaves_nothing_behind(tmp_path):
+    runs = tmp_path / "runs"
+    out = make("submit", "EXP=smoke-ram", "CLUSTER=slurm", f"RUNS={runs}", "OVERRIDES=resources.gpus=1")
+    assert out.returncode != 0 and "slurm refused the job" in out.stderr and "Traceback" not in out.stderr
+    assert not runs.exists()
