@@ -38,16 +38,15 @@ def cmd_submit(args: argparse.Namespace) -> int:
 
     cluster = sub.resolve_cluster(args.cluster)
     overrides = parse_overrides(args.overrides)
+    seeds: list[int | None]
     if args.seeds:
-        seeds: list[int | None] = list(parse_seeds(args.seeds))
+        seeds = list(parse_seeds(args.seeds))
+    elif args.seed in (None, ""):
+        seeds = [None]  # the spec's own seed
+    elif str(args.seed).isdigit():
+        seeds = [int(args.seed)]
     else:
-        seeds = (
-            [int(args.seed) if args.seed not in (None, "") else None]
-            if args.seed is None or str(args.seed).isdigit()
-            else []
-        )
-        if not seeds:
-            raise SpecError(f"SEED={args.seed!r}: expected a non-negative integer")
+        raise SpecError(f"SEED={args.seed!r}: expected a non-negative integer")
     specs = [load_experiment(args.exp, seed, overrides) for seed in seeds]
     runs_root = Path(args.runs)
     for spec in specs:
@@ -131,6 +130,8 @@ def _selected_runs(args: argparse.Namespace) -> list:
         raise SpecError("EXP is required, e.g. make logs EXP=image-50k-buffer SEED=0")
     runs = [r for r in all_runs(Path(args.runs)) if r.root.parent.name == args.exp]
     if args.seed not in (None, ""):
+        if not str(args.seed).isdigit():
+            raise SpecError(f"SEED={args.seed!r}: expected a non-negative integer")
         runs = [r for r in runs if r.root == RunFolder.of(args.runs, args.exp, int(args.seed)).root]
     if not runs:
         raise SpecError(
