@@ -6,6 +6,7 @@ sync, log, checkpoint. The trainer alone owns the run folder's checkpoints and m
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import sys
@@ -348,8 +349,6 @@ def _fmt_duration(seconds: float) -> str:
 
 
 def _progress_json(c: Counters, total: int, steps_per_s: float) -> str:
-    import json
-
     return json.dumps(
         {
             "step": c.step,
