@@ -177,12 +177,13 @@ def committed_dirs(checkpoints_dir: Path) -> list[Path]:
     return sorted(dirs, key=lambda p: p.name, reverse=True)
 
 
-def latest_verified(checkpoints_dir: Path, need_replay: bool) -> Checkpoint | None:
+def latest_verified(checkpoints_dir: Path, need_replay: bool, deep: bool = True) -> Checkpoint | None:
     """The newest checkpoint that verifies (and holds a replay when ``need_replay``); each one
-    skipped on the way is reported, never silently used."""
+    skipped on the way is reported, never silently used. ``deep=False`` checks sizes only: for
+    status and "is it finished", where hashing a 7 GB replay would be wasted."""
     for folder in committed_dirs(checkpoints_dir):
         try:
-            ckpt = verify(folder)
+            ckpt = verify(folder, deep=deep)
         except CheckpointError as e:
             log.warning("skipping checkpoint: %s", e)
             continue

@@ -10,6 +10,17 @@ from pathlib import Path
 from typing import Any
 
 
+def format_duration(seconds: float | None) -> str:
+    """``1h05m`` / ``4m07s``; ``-`` when unknown, ``?`` when infinite (no speed yet)."""
+    if seconds is None:
+        return "-"
+    if seconds == float("inf"):
+        return "?"
+    m, s = divmod(int(seconds), 60)
+    h, m = divmod(m, 60)
+    return f"{h}h{m:02d}m" if h else f"{m}m{s:02d}s"
+
+
 def atomic_write_text(path: Path, text: str) -> None:
     """Replace ``path`` by rename from a temporary sibling: readers see old or new, never half."""
     tmp = path.with_name(f".tmp-{path.name}-{os.getpid()}")

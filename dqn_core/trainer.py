@@ -22,7 +22,7 @@ import torch
 from dqn_core import checkpoint as ckpt_io
 from dqn_core.agent import DQNAgent
 from dqn_core.envs import BreakoutEnv, CartPoleEnv, make_env
-from dqn_core.metrics import MetricsLog, atomic_write_text
+from dqn_core.metrics import MetricsLog, atomic_write_text, format_duration
 from dqn_core.networks import build_q_network
 from dqn_core.replay import ReplayBuffer
 from dqn_core.run_folder import RunFolder
@@ -294,10 +294,7 @@ def restore(ckpt: ckpt_io.Checkpoint, pieces: Pieces) -> tuple[Counters, np.ndar
     torch.set_rng_state(torch_rng["cpu"])
     if "cuda" in torch_rng and torch.cuda.is_available():
         torch.cuda.set_rng_state_all(torch_rng["cuda"])
-    replay_state = {
-        name: ckpt_io.load_array(ckpt, f"replay/{name}")
-        for name in ("frames", "actions", "rewards", "terminated", "truncated", "first", "last", "position")
-    }
+    replay_state = {name: ckpt_io.load_array(ckpt, f"replay/{name}") for name in pieces.replay.state_dict()}
     pieces.replay.load_state_dict(replay_state)
     state = ckpt_io.load_state(ckpt)
     pieces.rng.bit_generator.state = state["rng"]
@@ -336,16 +333,8 @@ def _report(bar: Any, spec: ExperimentSpec, c: Counters, row: dict[str, Any], st
         c.lives_lost,
         ret_s,
         steps_per_s,
-        _fmt_duration(eta_s),
+        format_duration(eta_s),
     )
-
-
-def _fmt_duration(seconds: float) -> str:
-    if seconds == float("inf"):
-        return "?"
-    m, s = divmod(int(seconds), 60)
-    h, m = divmod(m, 60)
-    return f"{h}h{m:02d}m" if h else f"{m}m{s:02d}s"
 
 
 def _progress_json(c: Counters, total: int, steps_per_s: float) -> str:

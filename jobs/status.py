@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from dqn_core import checkpoint as ckpt_io
+from dqn_core.metrics import format_duration
 from dqn_core.run_folder import RunFolder
 from jobs import ledger
 
@@ -73,14 +74,8 @@ def run_status(run: RunFolder) -> RunStatus | None:
         return None
     spec = json.loads(run.spec_path.read_text())
     total = int(spec["schedule"]["total_steps"])
-    dirs = ckpt_io.committed_dirs(run.checkpoints)
-    newest = None
-    for d in dirs:
-        try:
-            newest = ckpt_io.verify(d, deep=False).step
-            break
-        except ckpt_io.CheckpointError:
-            continue
+    latest = ckpt_io.latest_verified(run.checkpoints, need_replay=False, deep=False)
+    newest = None if latest is None else latest.step
     progress = json.loads(run.progress.read_text()) if run.progress.exists() else {}
     step = int(progress.get("step", newest or 0))
     records = ledger.read(run.ledger)
@@ -129,14 +124,6 @@ def all_runs(runs_root: Path) -> list[RunFolder]:
     return [RunFolder(p.parent) for p in sorted(runs_root.glob("*/seed-*/spec.json"))]
 
 
-def _fmt_s(seconds: float | None) -> str:
-    if seconds is None:
-        return "-"
-    m, s = divmod(int(seconds), 60)
-    h, m = divmod(m, 60)
-    return f"{h}h{m:02d}m" if h else f"{m}m{s:02d}s"
-
-
 def format_table(statuses: list[RunStatus]) -> str:
     header = [
         "experiment",
@@ -161,9 +148,9 @@ def format_table(statuses: list[RunStatus]) -> str:
                 "-" if s.newest_checkpoint is None else str(s.newest_checkpoint),
                 s.attempts,
                 s.job_id,
-                _fmt_s(s.log_age_s),
+                format_duration(s.log_age_s),
                 "-" if s.steps_per_s is None else f"{s.steps_per_s:.0f}",
-                _fmt_s(s.eta_s),
+                format_duration(s.eta_s),
             ]
         )
     widths = [max(len(r[i]) for r in rows) for i in range(len(header))]

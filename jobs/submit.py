@@ -57,7 +57,7 @@ def check_run_folder(spec: ExperimentSpec, runs_root: Path) -> tuple[RunFolder, 
                 f"{run.root} already holds a run of a different spec (differs in: {', '.join(changed)}); "
                 "resume it with the same spec, or choose another RUNS or SEED"
             )
-    latest = ckpt_io.latest_verified(run.checkpoints, need_replay=False)
+    latest = ckpt_io.latest_verified(run.checkpoints, need_replay=False, deep=False)
     finished = latest is not None and latest.step >= spec.schedule.total_steps
     return run, finished
 
