@@ -79,8 +79,9 @@ def bench_bound() -> dict[str, float]:
     }
 
 
-def bench_training(steps: int, learning_starts: int) -> dict[str, float]:
-    """Our trainer on the SB3 peer's work (buffer 50k, update every 4, target 10k), scaled."""
+def bench_training(steps: int, learning_starts: int, precision: str) -> dict[str, float]:
+    """Our trainer on the SB3 peer's work: buffer 50k, update every 4, target 10k, and SB3's
+    exploration (random until learning starts; its epsilon has decayed to 0.05 by then)."""
     overrides = [
         f"schedule.total_steps={steps}",
         f"schedule.learning_starts={learning_starts}",
@@ -91,15 +92,17 @@ def bench_training(steps: int, learning_starts: int) -> dict[str, float]:
         f"checkpoint.dense_until_steps={steps}",
         f"checkpoint.sparse_every_steps={steps}",
         f"schedule.log_every_steps={steps}",
-        "agent.epsilon_decay_steps=10000",
+        "agent.epsilon_start=0.05",
+        "agent.epsilon_end=0.05",
         "resources.cpus=2",
+        f"agent.precision={precision}",
     ]
     spec = load_experiment("image-50k-buffer", overrides=overrides)
     with tempfile.TemporaryDirectory() as tmp:
         t = time.perf_counter()
         train(spec, RunFolder.of(tmp, spec.name, 0), progress_bar=False)
         wall_s = time.perf_counter() - t
-    return {"steps": steps, "wall_s": wall_s, "steps_per_s": steps / wall_s}
+    return {"steps": steps, "wall_s": wall_s, "steps_per_s": steps / wall_s, "precision": precision}
 
 
 def bench_sb3(steps: int, learning_starts: int) -> dict[str, float] | None:

@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
+from contextlib import nullcontext
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -34,10 +35,14 @@ class DQNAgent:
         max_grad_norm: float,
         adam_eps: float,
         device: torch.device,
+        precision: Literal["fp32", "bf16"] = "fp32",
     ) -> None:
         self.device = device
-        self.online = online.to(device)
-        self.target = target.to(device)
+        self.precision = precision
+        # bf16: oneDNN's AMX kernels want NHWC; a no-op for networks without 4-d weights
+        layout = torch.channels_last if precision == "bf16" else torch.contiguous_format
+        self.online = online.to(device, memory_format=layout)
+        self.target = target.to(device, memory_format=layout)
         self.target.load_state_dict(self.online.state_dict())
         self.target.requires_grad_(False)
         self.num_actions = num_actions
@@ -66,6 +71,12 @@ class DQNAgent:
     def greedy(self, obs: np.ndarray) -> np.ndarray:
         return self.q_values(obs).argmax(dim=1).cpu().numpy()
 
+    def _autocast(self) -> Any:
+        """bf16 autocast for the update's forward passes; the loss and Adam stay fp32."""
+        if self.precision == "bf16":
+            return torch.autocast(self.device.type, dtype=torch.bfloat16)
+        return nullcontext()
+
     def update(self, batch: Batch) -> UpdateStats:
         """One gradient step on the TD error of ``batch``."""
         dev = self.device
@@ -74,9 +85,11 @@ class DQNAgent:
         actions = torch.as_tensor(batch.actions, device=dev)
         rewards = torch.as_tensor(batch.rewards, device=dev)
         not_done = 1.0 - torch.as_tensor(batch.terminated, device=dev, dtype=torch.float32)
-        with torch.no_grad():
-            target = rewards + self.gamma * not_done * self.target(next_obs).max(dim=1).values
-        q_all = self.online(obs)
+        with self._autocast():
+            with torch.no_grad():
+                next_q = self.target(next_obs).float().max(dim=1).values
+            q_all = self.online(obs).float()
+        target = rewards + self.gamma * not_done * next_q
         q = q_all.gather(1, actions[:, None]).squeeze(1)
         loss = F.smooth_l1_loss(q, target)
         self.optimizer.zero_grad(set_to_none=True)

@@ -4,7 +4,8 @@ A checkpoint is a folder written under a temporary name (``.tmp-...``, which no 
 each file fsynced, committed by ``manifest.json`` (sha256 and size of every file) written last,
 then renamed to ``step-<10 digits>``. Readers take the newest folder whose manifest verifies.
 Everything loads without pickle: torch files hold plain state dicts (``weights_only=True``),
-arrays are .npy (``allow_pickle=False``), the rest is JSON.
+arrays are .npy streamed through zstd (``.npy.zst``; a full 1M-frame replay shrinks from 7 GB
+to well under 1 GB), the rest is JSON. Older checkpoints' plain ``.npy`` files still load.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pyarrow as pa
 import torch
 
 log = logging.getLogger(__name__)
@@ -27,6 +29,9 @@ log = logging.getLogger(__name__)
 MANIFEST = "manifest.json"
 FORMAT_VERSION = 1
 _TMP_PREFIX = ".tmp-"
+_ARRAY_SUFFIX = ".npy.zst"
+_CODEC = "zstd"  # Arrow's streaming zstd (level 1): ~2 GB/s each way on Breakout frames here
+_CHUNK_BYTES = 64 << 20
 
 
 class CheckpointError(Exception):
@@ -57,6 +62,15 @@ class _HashingFile:
     def flush(self) -> None:
         self._f.flush()
 
+    # the file-object protocol Arrow's PythonFile asks of a sink
+    closed = False
+
+    def writable(self) -> bool:
+        return True
+
+    def close(self) -> None:
+        """The owner closes the real file (after fsync)."""
+
 
 def _fsync_dir(path: Path) -> None:
     fd = os.open(path, os.O_RDONLY)
@@ -67,11 +81,14 @@ def _fsync_dir(path: Path) -> None:
 
 
 def _write_file(path: Path, payload: bytes | np.ndarray) -> dict[str, Any]:
+    """Write bytes as they are, or an array as a zstd stream of its .npy form; either way the
+    sha256 and size are of the bytes on disk."""
     path.parent.mkdir(parents=True, exist_ok=True)
     with open(path, "wb") as raw:
         f = _HashingFile(raw)
         if isinstance(payload, np.ndarray):
-            np.lib.format.write_array(f, np.ascontiguousarray(payload), allow_pickle=False)
+            with pa.CompressedOutputStream(pa.PythonFile(f, mode="w"), _CODEC) as z:
+                np.lib.format.write_array(z, np.ascontiguousarray(payload), allow_pickle=False)
         else:
             f.write(payload)
         raw.flush()
@@ -103,7 +120,7 @@ def write_checkpoint(
     """Write one checkpoint folder atomically and return it.
 
     ``torch_files``: name -> state dict (saved as ``<name>.pt``); ``arrays``: relative path ->
-    array (saved as ``<path>.npy``); ``state``: JSON-safe values (``state.json``).
+    array (saved as ``<path>.npy.zst``); ``state``: JSON-safe values (``state.json``).
     """
     parent = final_dir.parent
     parent.mkdir(parents=True, exist_ok=True)
@@ -116,7 +133,7 @@ def write_checkpoint(
         for name, obj in torch_files.items():
             files[f"{name}.pt"] = _write_file(tmp / f"{name}.pt", _torch_bytes(obj))
         for rel, arr in arrays.items():
-            files[f"{rel}.npy"] = _write_file(tmp / f"{rel}.npy", arr)
+            files[rel + _ARRAY_SUFFIX] = _write_file(tmp / (rel + _ARRAY_SUFFIX), arr)
         files["state.json"] = _write_file(tmp / "state.json", json.dumps(state).encode())
         has_replay = any(k.startswith("replay/") for k in files)
         manifest = {"format": FORMAT_VERSION, "step": step, "has_replay": has_replay, "files": files}
@@ -197,8 +214,44 @@ def load_torch(ckpt: Checkpoint, name: str, device: torch.device | str = "cpu") 
     return torch.load(ckpt.path / f"{name}.pt", map_location=device, weights_only=True)
 
 
-def load_array(ckpt: Checkpoint, rel: str) -> np.ndarray:
-    return np.load(ckpt.path / f"{rel}.npy", allow_pickle=False)
+def load_array(ckpt: Checkpoint, rel: str, out: np.ndarray | None = None) -> np.ndarray:
+    """The array saved as ``rel``. With ``out`` it is decompressed straight into ``out`` (whose
+    shape and dtype must match), so a 7 GB replay is never held twice."""
+    if f"{rel}.npy" in ckpt.manifest["files"]:  # written before compression came in
+        arr = np.load(ckpt.path / f"{rel}.npy", allow_pickle=False)
+        if out is None:
+            return arr
+        _check_like(ckpt, rel, arr.shape, arr.dtype, out)
+        out[...] = arr
+        return out
+    path = ckpt.path / (rel + _ARRAY_SUFFIX)
+    with pa.CompressedInputStream(pa.OSFile(str(path)), _CODEC) as z:
+        version = np.lib.format.read_magic(z)
+        read_header = (
+            np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+        )
+        shape, fortran_order, dtype = read_header(z)
+        if fortran_order:
+            raise CheckpointError(f"{ckpt.path}: {rel} is Fortran-ordered; this writer never does that")
+        if out is None:
+            out = np.empty(shape, dtype)
+        _check_like(ckpt, rel, shape, dtype, out)
+        flat = memoryview(out.reshape(-1).view(np.uint8))
+        pos = 0
+        while pos < len(flat):
+            n = z.readinto(flat[pos : pos + _CHUNK_BYTES])
+            if n == 0:
+                raise CheckpointError(f"{ckpt.path}: {rel} ends after {pos} of {len(flat)} bytes")
+            pos += n
+    return out
+
+
+def _check_like(ckpt: Checkpoint, rel: str, shape: tuple[int, ...], dtype: np.dtype, out: np.ndarray) -> None:
+    if tuple(shape) != out.shape or np.dtype(dtype) != out.dtype or not out.flags.c_contiguous:
+        raise CheckpointError(
+            f"{ckpt.path}: {rel} holds {tuple(shape)} {np.dtype(dtype)}, but this run expects "
+            f"{out.shape} {out.dtype} (was the spec changed since the checkpoint was written?)"
+        )
 
 
 def load_state(ckpt: Checkpoint) -> dict[str, Any]:

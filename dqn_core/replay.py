@@ -126,7 +126,8 @@ class ReplayBuffer:
 
     # -- state and invariants ---------------------------------------------------------------
     def state_dict(self) -> dict[str, np.ndarray]:
-        """Arrays only, so a checkpoint stores them as plain .npy files."""
+        """Arrays only, so a checkpoint stores them as .npy streams. The fields are the store's
+        own arrays, not copies: a checkpoint loader may fill them in place."""
         state = {f: getattr(self, f) for f in _FIELDS}
         state["position"] = np.array([self.cursor, self.size], dtype=np.int64)
         return state
@@ -137,7 +138,8 @@ class ReplayBuffer:
             dst = getattr(self, f)
             if src.shape != dst.shape or src.dtype != dst.dtype:
                 raise ValueError(f"replay field {f}: {src.shape}/{src.dtype} != {dst.shape}/{dst.dtype}")
-            dst[:] = src
+            if src is not dst:  # filled in place already when restored from a checkpoint
+                dst[:] = src
         self.cursor, self.size = (int(x) for x in state["position"])
         self.check_valid()
 

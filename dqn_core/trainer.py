@@ -95,7 +95,15 @@ def build(spec: ExperimentSpec, device: torch.device) -> Pieces:
     target = build_network(spec, env.num_actions, env.obs_shape)
     a = spec.agent
     agent = DQNAgent(
-        online, target, env.num_actions, a.learning_rate, a.gamma, a.max_grad_norm, a.adam_eps, device
+        online,
+        target,
+        env.num_actions,
+        a.learning_rate,
+        a.gamma,
+        a.max_grad_norm,
+        a.adam_eps,
+        device,
+        a.precision,
     )
     stack = env.obs_shape[0] if e.observation == "image" else 1
     frame_shape = env.obs_shape[1:] if e.observation == "image" else env.obs_shape
@@ -294,7 +302,9 @@ def restore(ckpt: ckpt_io.Checkpoint, pieces: Pieces) -> tuple[Counters, np.ndar
     torch.set_rng_state(torch_rng["cpu"])
     if "cuda" in torch_rng and torch.cuda.is_available():
         torch.cuda.set_rng_state_all(torch_rng["cuda"])
-    replay_state = {name: ckpt_io.load_array(ckpt, f"replay/{name}") for name in pieces.replay.state_dict()}
+    replay_state = pieces.replay.state_dict()  # its own arrays: filled in place, never twice
+    for name, dst in replay_state.items():
+        ckpt_io.load_array(ckpt, f"replay/{name}", out=dst)
     pieces.replay.load_state_dict(replay_state)
     state = ckpt_io.load_state(ckpt)
     pieces.rng.bit_generator.state = state["rng"]

@@ -50,6 +50,11 @@ class AgentSpec(_Frozen):
     torch_threads: int | None = Field(
         None, ge=1, description="CPU threads for torch (None: resources.cpus, capped by the usable cores)."
     )
+    precision: Literal["fp32", "bf16"] = Field(
+        "fp32",
+        description="bf16: the update's forward passes run under bf16 autocast (AMX on recent Xeons, "
+        "tensor cores on CUDA) with channels-last images; weights, Adam, loss and acting stay fp32.",
+    )
 
 
 class ReplaySpec(_Frozen):

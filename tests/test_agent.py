@@ -72,3 +72,34 @@ def test_state_dict_round_trip():
     b.load_state_dict(a.state_dict())
     assert torch.equal(a.online.table, b.online.table)
     assert a.optimizer.state_dict()["state"].keys() == b.optimizer.state_dict()["state"].keys()
+
+
+def _nature_agent(precision: str) -> DQNAgent:
+    from dqn_core.networks import NatureCNN
+
+    torch.manual_seed(0)
+    online, target = NatureCNN(4, 4), NatureCNN(4, 4)
+    return DQNAgent(online, target, 4, 1e-4, 0.99, 1.0, 1e-7, torch.device("cpu"), precision)
+
+
+def test_bf16_updates_track_fp32_losses():
+    """The fast path computes the same losses as fp32, within bf16's rounding, over a run of
+    updates from the same weights on the same batches (so its gradients point the same way)."""
+    rng = np.random.default_rng(0)
+    frames = rng.integers(0, 255, (8, 4, 84, 84), dtype=np.uint8)  # a few screens, revisited
+    batches = []
+    for _ in range(30):
+        i, j = rng.integers(0, 8, 32), rng.integers(0, 8, 32)
+        batches.append(
+            Batch(frames[i], rng.integers(0, 4, 32), rng.random(32).astype(np.float32), frames[j], j == 0)
+        )
+    agents = {p: _nature_agent(p) for p in ("fp32", "bf16")}
+    assert agents["bf16"].online.body[0].weight.is_contiguous(memory_format=torch.channels_last)
+    losses = {p: [float(a.update(b).loss) for b in batches] for p, a in agents.items()}
+    fp32, bf16 = np.array(losses["fp32"]), np.array(losses["bf16"])
+    assert not np.array_equal(fp32, bf16)  # bf16 really ran
+    np.testing.assert_allclose(bf16, fp32, rtol=0.02, atol=1e-3)
+    assert fp32[-5:].mean() < fp32[:5].mean()  # the updates fit the batches (both paths)
+    assert bf16[-5:].mean() < bf16[:5].mean()
+    # weights stay fp32 masters in both
+    assert all(p.dtype == torch.float32 for p in agents["bf16"].online.parameters())

@@ -29,7 +29,7 @@ def test_round_trip_without_pickle(tmp_path):
     np.testing.assert_array_equal(ck.load_array(v, "replay/frames"), np.full((5, 3), 100, np.uint8))
     assert ck.load_state(v) == {"step": 100}
     manifest = json.loads((c.path / "manifest.json").read_text())
-    assert set(manifest["files"]) == {"model.pt", "obs.npy", "replay/frames.npy", "state.json"}
+    assert set(manifest["files"]) == {"model.pt", "obs.npy.zst", "replay/frames.npy.zst", "state.json"}
 
 
 def test_corrupt_or_uncommitted_newest_is_skipped(tmp_path, caplog):
@@ -51,7 +51,7 @@ def test_corrupt_or_uncommitted_newest_is_skipped(tmp_path, caplog):
 
 def test_truncated_file_is_caught_without_hashing(tmp_path):
     c = write(tmp_path, 100)
-    path = c.path / "replay" / "frames.npy"
+    path = c.path / "replay" / "frames.npy.zst"
     path.write_bytes(path.read_bytes()[:-3])
     with pytest.raises(ck.CheckpointError, match="bytes"):
         ck.verify(c.path, deep=False)
@@ -80,3 +80,43 @@ def test_failed_write_leaves_previous_checkpoint_and_no_folder(tmp_path):
     assert [d.name for d in ck.committed_dirs(tmp_path)] == ["step-0000000100"]
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".tmp-")]
     assert ck.latest_verified(tmp_path, need_replay=True).step == 100
+
+
+@pytest.mark.parametrize("kind", ["screens", "noise", "bool", "float"])
+def test_compressed_arrays_round_trip_bit_exactly_in_place(tmp_path, kind):
+    rng = np.random.default_rng(1)
+    arrays = {
+        "screens": np.repeat(rng.integers(0, 255, (3, 84, 84), dtype=np.uint8), 400, axis=0),
+        "noise": rng.integers(0, 255, (300, 84, 84), dtype=np.uint8),  # does not compress
+        "bool": rng.random(100_000) < 0.01,
+        "float": rng.standard_normal(50_000).astype(np.float32),
+    }
+    arr = arrays[kind]
+    c = ck.write_checkpoint(tmp_path / "step-0000000001", 1, {}, {"replay/x": arr}, {})
+    v = ck.verify(c.path)
+    out = np.zeros_like(arr)
+    got = ck.load_array(v, "replay/x", out=out)
+    assert got is out and out.dtype == arr.dtype and np.array_equal(out, arr)
+    assert np.array_equal(ck.load_array(v, "replay/x"), arr)
+    if kind == "screens":  # repeated screens shrink far below their raw size
+        assert (c.path / "replay" / "x.npy.zst").stat().st_size < arr.nbytes / 20
+
+
+def test_load_into_an_array_of_another_shape_is_refused(tmp_path):
+    c = ck.write_checkpoint(tmp_path / "step-0000000001", 1, {}, {"replay/x": np.zeros((4, 3), np.uint8)}, {})
+    with pytest.raises(ck.CheckpointError, match=r"holds \(4, 3\) uint8, but this run expects \(5, 3\)"):
+        ck.load_array(ck.verify(c.path), "replay/x", out=np.zeros((5, 3), np.uint8))
+
+
+def test_checkpoints_written_before_compression_still_load(tmp_path):
+    c = ck.write_checkpoint(tmp_path / "step-0000000001", 1, {}, {}, {})
+    old = np.arange(12, dtype=np.int64).reshape(3, 4)
+    np.save(c.path / "position.npy", old)  # the old layout: a plain .npy listed in the manifest
+    manifest = json.loads((c.path / "manifest.json").read_text())
+    size = (c.path / "position.npy").stat().st_size
+    manifest["files"]["position.npy"] = {"sha256": ck._sha256(c.path / "position.npy"), "bytes": size}
+    (c.path / "manifest.json").write_text(json.dumps(manifest))
+    v = ck.verify(c.path)
+    assert np.array_equal(ck.load_array(v, "position"), old)
+    out = np.zeros_like(old)
+    assert np.array_equal(ck.load_array(v, "position", out=out), old) and np.array_equal(out, old)

@@ -28,8 +28,10 @@ def greedy_returns(net: torch.nn.Module, games: int, seed: int) -> list[float]:
     return returns
 
 
-def test_dqn_solves_cartpole(tmp_path):
-    spec = load_experiment("cartpole")
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_dqn_solves_cartpole(tmp_path, precision):
+    """fp32 is the reference; bf16 is the fast path, which must learn just as well."""
+    spec = load_experiment("cartpole", overrides=[f"agent.precision={precision}"])
     run = RunFolder.of(tmp_path, spec.name, spec.seed)
     assert train(spec, run).status == "finished"
     means = {}

@@ -90,7 +90,7 @@ def test_run_folder_layout(tmp_path):
         "optimizer.pt",
         "torch_rng.pt",
         "state.json",
-        "replay/frames.npy",
+        "replay/frames.npy.zst",
     } <= set(files)
     assert not (run.checkpoint_dir(1000) / "replay").exists()  # replay only in the newest
     assert list(run.tensorboard.glob("events.out.tfevents.*"))
