@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -82,10 +83,13 @@ def analyze(
     seed: int | None,
     protocol: Protocol,
     progress_bar: bool | None = None,
+    workers: int | None = None,
 ) -> AnalyzeReport:
-    """Evaluate each verified checkpoint that has no summary row under ``protocol`` yet."""
+    """Evaluate each verified checkpoint that has no summary row under ``protocol`` yet, on
+    ``workers`` processes (default: one per core this process may use; on CUDA, one)."""
     report = AnalyzeReport()
     device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    workers = workers or len(os.sched_getaffinity(0))
     runs = runs_of(runs_root, experiment, seed)
     if not runs:
         raise FileNotFoundError(f"no runs of {experiment!r} under {runs_root}")
@@ -121,6 +125,7 @@ def analyze(
                     device,
                     bar_on,
                     f"{spec.name} seed {spec.seed} step {c.step} ({n}/{len(todo)})",
+                    workers,
                 )
                 tables.write_once(episodes_table(keys, episodes, protocol), episodes_path)
             ep_table = pq.read_table(episodes_path)
@@ -141,12 +146,14 @@ def analyze(
     return report
 
 
-def _evaluate_with_progress(spec, net, protocol, device, bar_on: bool, label: str) -> list[Episode]:
+def _evaluate_with_progress(
+    spec, net, protocol, device, bar_on: bool, label: str, workers: int
+) -> list[Episode]:
     if bar_on:
         from tqdm import tqdm
 
         with tqdm(total=protocol.episodes, desc=label, unit="ep") as bar:
-            return evaluate(spec, net, protocol, device, on_episode=lambda e: bar.update(1))
+            return evaluate(spec, net, protocol, device, on_episode=lambda e: bar.update(1), workers=workers)
     count = {"n": 0}
 
     def note(e: Episode) -> None:
@@ -154,4 +161,4 @@ def _evaluate_with_progress(spec, net, protocol, device, bar_on: bool, label: st
         if count["n"] % max(1, protocol.episodes // 4) == 0:
             log.info("%s: %d/%d episodes", label, count["n"], protocol.episodes)
 
-    return evaluate(spec, net, protocol, device, on_episode=note)
+    return evaluate(spec, net, protocol, device, on_episode=note, workers=workers)

@@ -2,12 +2,16 @@
 
 Every game gets a fixed quota of episodes (game ``g`` plays episodes ``g, g+K, g+2K, ...``),
 so short episodes do not finish first and bias the mean, and each episode's seed alone
-decides its reward.
+decides its reward. With ``workers > 1`` the episodes are dealt to that many processes (each
+one core, its own batch of games): the emulator, not the network, is most of the time.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import multiprocessing as mp
+import queue
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -55,12 +59,20 @@ def evaluate(
     device: torch.device,
     parallel_games: int | None = None,
     on_episode: Callable[[Episode], None] | None = None,
+    workers: int = 1,
+    episode_ids: Sequence[int] | None = None,
 ) -> list[Episode]:
-    """Play ``protocol.episodes`` whole games with epsilon-greedy ``net``; ``on_episode`` is
-    called as each one ends (progress)."""
-    k = max(1, min(parallel_games or protocol.parallel_games, protocol.episodes))
+    """Play ``protocol.episodes`` whole games (or just ``episode_ids``) with epsilon-greedy
+    ``net``; ``on_episode`` is called as each one ends (progress). ``parallel_games`` is the
+    total batch of games, shared out among ``workers`` processes (CPU only)."""
+    ids = list(range(protocol.episodes)) if episode_ids is None else list(episode_ids)
+    games = parallel_games or protocol.parallel_games
+    workers = max(1, min(workers, len(ids)))
+    if workers > 1 and device.type == "cpu":
+        return _evaluate_in_workers(spec, net, protocol, ids, games, workers, on_episode)
+    k = max(1, min(games, len(ids)))
     envs = [make_eval_env(spec, protocol) for _ in range(k)]
-    quotas = [list(range(g, protocol.episodes, k)) for g in range(k)]
+    quotas = [ids[g::k] for g in range(k)]
     current: list[Episode | None] = [None] * k
     rngs: list[np.random.Generator | None] = [None] * k
     obs: list[np.ndarray | None] = [None] * k
@@ -100,6 +112,64 @@ def evaluate(
                         on_episode(ep)
                     start(g)
     return sorted(done, key=lambda e: e.episode)
+
+
+_progress: Any = None  # the worker's end of the parent's episode queue
+
+
+def _worker_init(progress: Any) -> None:
+    global _progress
+    _progress = progress
+    torch.set_num_threads(1)  # one core per worker; the workers fill the machine together
+
+
+def _worker_evaluate(
+    spec: ExperimentSpec, model_state: dict[str, Any], protocol: Protocol, ids: list[int], games: int
+) -> int:
+    net, _ = load_network(spec, model_state, torch.device("cpu"))
+    done = evaluate(
+        spec, net, protocol, torch.device("cpu"), games, on_episode=_progress.put, episode_ids=ids
+    )
+    return len(done)
+
+
+def _evaluate_in_workers(
+    spec: ExperimentSpec,
+    net: torch.nn.Module,
+    protocol: Protocol,
+    ids: list[int],
+    games: int,
+    workers: int,
+    on_episode: Callable[[Episode], None] | None,
+) -> list[Episode]:
+    """Deal ``ids`` round-robin to ``workers`` spawned processes and gather their episodes as
+    they end. A worker's exception (or death) is raised here, with no partial result."""
+    ctx = mp.get_context("spawn")  # never fork a process that has started torch's threads
+    progress = ctx.Queue()
+    model_state = {k: v.detach().cpu() for k, v in net.state_dict().items()}
+    shares = [ids[w::workers] for w in range(workers)]
+    per_worker = max(1, games // workers)
+    done: list[Episode] = []
+    with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_worker_init, initargs=(progress,)) as pool:
+        futures = [pool.submit(_worker_evaluate, spec, model_state, protocol, s, per_worker) for s in shares]
+        while len(done) < len(ids):
+            try:
+                ep = progress.get(timeout=0.5)
+            except queue.Empty:
+                _raise_if_failed(futures)
+                continue
+            done.append(ep)
+            if on_episode is not None:
+                on_episode(ep)
+        for f in futures:
+            f.result()
+    return sorted(done, key=lambda e: e.episode)
+
+
+def _raise_if_failed(futures: list[Any]) -> None:
+    for f in futures:
+        if f.done() and f.exception() is not None:
+            raise f.exception()
 
 
 def replay_episode(

@@ -87,6 +87,21 @@ def test_batched_evaluation_equals_one_game_at_a_time(runs):
     single = evaluate(spec, net, PROTOCOL, torch.device("cpu"), parallel_games=1)
     assert [e.reward for e in batched] == [e.reward for e in single]
     assert [e.actions for e in batched] == [e.actions for e in single]
+    seen = []
+    in_workers = evaluate(
+        spec, net, PROTOCOL, torch.device("cpu"), parallel_games=4, workers=2, on_episode=seen.append
+    )
+    assert [e.episode for e in in_workers] == list(range(PROTOCOL.episodes))
+    assert sorted(e.episode for e in seen) == list(range(PROTOCOL.episodes))  # progress, once each
+    assert [e.reward for e in in_workers] == [e.reward for e in single]
+    assert [e.actions for e in in_workers] == [e.actions for e in single]
+
+
+def test_a_failing_worker_is_an_error_not_a_short_result(runs):
+    spec = small_spec("smoke-ram")
+    net = torch.nn.Linear(3, 2)  # the wrong network for this spec: workers cannot load it
+    with pytest.raises(RuntimeError, match="state_dict"):
+        evaluate(spec, net, PROTOCOL, torch.device("cpu"), parallel_games=2, workers=2)
 
 
 def test_new_checkpoint_adds_only_its_rows_and_corrupt_one_is_skipped(runs, tmp_path, caplog):
