@@ -71,6 +71,14 @@ class DQNAgent:
     def greedy(self, obs: np.ndarray) -> np.ndarray:
         return self.q_values(obs).argmax(dim=1).cpu().numpy()
 
+    def _to_device(self, array: np.ndarray) -> torch.Tensor:
+        """On CUDA: through pinned memory, without blocking (the caching host allocator keeps
+        the pinned copy alive until the transfer is done); on the CPU: no copy at all."""
+        t = torch.from_numpy(np.ascontiguousarray(array))
+        if self.device.type != "cuda":
+            return t
+        return t.pin_memory().to(self.device, non_blocking=True)
+
     def _autocast(self) -> Any:
         """bf16 autocast for the update's forward passes; the loss and Adam stay fp32."""
         if self.precision == "bf16":
@@ -79,12 +87,11 @@ class DQNAgent:
 
     def update(self, batch: Batch) -> UpdateStats:
         """One gradient step on the TD error of ``batch``."""
-        dev = self.device
-        obs = torch.as_tensor(batch.obs, device=dev)
-        next_obs = torch.as_tensor(batch.next_obs, device=dev)
-        actions = torch.as_tensor(batch.actions, device=dev)
-        rewards = torch.as_tensor(batch.rewards, device=dev)
-        not_done = 1.0 - torch.as_tensor(batch.terminated, device=dev, dtype=torch.float32)
+        obs, next_obs, actions, rewards, terminated = (
+            self._to_device(a)
+            for a in (batch.obs, batch.next_obs, batch.actions, batch.rewards, batch.terminated)
+        )
+        not_done = 1.0 - terminated.float()
         with self._autocast():
             with torch.no_grad():
                 next_q = self.target(next_obs).float().max(dim=1).values
