@@ -94,6 +94,10 @@ def build(spec: ExperimentSpec, device: torch.device) -> Pieces:
     online = build_network(spec, env.num_actions, env.obs_shape)
     target = build_network(spec, env.num_actions, env.obs_shape)
     a = spec.agent
+    precision = a.precision
+    if precision == "bf16" and device.type == "cuda" and not torch.cuda.is_bf16_supported():
+        log.warning("%s has no bf16 support: the update runs in fp32", torch.cuda.get_device_name(device))
+        precision = "fp32"
     agent = DQNAgent(
         online,
         target,
@@ -103,7 +107,7 @@ def build(spec: ExperimentSpec, device: torch.device) -> Pieces:
         a.max_grad_norm,
         a.adam_eps,
         device,
-        a.precision,
+        precision,
     )
     stack = env.obs_shape[0] if e.observation == "image" else 1
     frame_shape = env.obs_shape[1:] if e.observation == "image" else env.obs_shape
