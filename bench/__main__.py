@@ -1,8 +1,11 @@
 """``make bench``: speed and memory figures, each measured side by side in this one run.
 
-Not part of ``make test``. Prints a table and writes ``bench/results.json``. Optional parts:
-``BENCH_SB3=1`` trains Stable-Baselines3's DQN on the same work (``pip install -e .[bench]``);
-``BENCH_1M=1`` fills a 1M-transition image replay and writes/loads its checkpoint.
+Not part of ``make test``. Prints a table and writes ``bench/results.json``. Runs on CUDA when
+there is one (the same code, unchanged). Knobs (environment variables):
+``BENCH_STEPS`` (30000) and ``BENCH_LEARNING_STARTS`` (10000): the training work;
+``BENCH_SB3`` (1; 0 skips): Stable-Baselines3's DQN on the same work, when installed
+(``pip install -e .[bench]``); ``BENCH_1M`` (1; 0 skips): the full 1M-transition replay run;
+``BENCH_EVAL_EPISODES`` (100); ``BENCH_TMP``: where checkpoints are written.
 """
 
 from __future__ import annotations
@@ -10,43 +13,67 @@ from __future__ import annotations
 import json
 import os
 import platform
-import resource
-import shutil
+import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
-from dqn_core import checkpoint as ck
 from dqn_core.agent import DQNAgent
 from dqn_core.envs import BreakoutEnv
 from dqn_core.networks import NatureCNN
 from dqn_core.replay import Batch, ReplayBuffer
 from dqn_core.run_folder import RunFolder
-from dqn_core.trainer import train
+from dqn_core.trainer import pick_device, train
 from jobs.catalogue import load_experiment
 
 RESULTS = Path(__file__).parent / "results.json"
 
 
-def timed(fn, repeat: int) -> float:
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def timed(fn: Callable[[], object], repeat: int, device: torch.device) -> float:
     """Median seconds of ``fn()`` over ``repeat`` calls, after two warm-up calls."""
     fn()
     fn()
     times = []
     for _ in range(repeat):
+        _sync(device)
         t = time.perf_counter()
         fn()
+        _sync(device)
         times.append(time.perf_counter() - t)
     return float(np.median(times))
 
 
-def bench_bound() -> dict[str, float]:
-    """The parts a training step is made of: env step, batch-1 forward, one update."""
+def machine(device: torch.device) -> dict[str, Any]:
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return {
+        "cpu": cpu,
+        "cores": len(os.sched_getaffinity(0)),
+        "torch": torch.__version__,
+        "device": str(device),
+        "gpu": torch.cuda.get_device_name(device) if device.type == "cuda" else None,
+    }
+
+
+def bench_parts(device: torch.device) -> dict[str, float]:
+    """The parts a training step is made of: env step, batch-1 forward, one update, sampling."""
     env = BreakoutEnv("image", seed=0)
     env.reset()
     rng = np.random.default_rng(0)
@@ -55,10 +82,8 @@ def bench_bound() -> dict[str, float]:
     for _ in range(n):
         if env.step(int(rng.integers(4))).game_over:
             env.reset()
-    env_step_s = (time.perf_counter() - t) / n
-    agent = DQNAgent(NatureCNN(4, 4), NatureCNN(4, 4), 4, 1e-3, 0.99, 1.0, 1e-7, torch.device("cpu"))
+    out = {"env_step_ms": 1e3 * (time.perf_counter() - t) / n}
     obs = rng.integers(0, 255, (4, 84, 84), dtype=np.uint8)
-    forward_s = timed(lambda: agent.greedy(obs[None]), 50)
     batch = Batch(
         rng.integers(0, 255, (32, 4, 84, 84), dtype=np.uint8),
         rng.integers(0, 4, 32),
@@ -66,20 +91,19 @@ def bench_bound() -> dict[str, float]:
         rng.integers(0, 255, (32, 4, 84, 84), dtype=np.uint8),
         np.zeros(32, bool),
     )
-    update_s = timed(lambda: agent.update(batch), 20)
+    for precision in ("fp32", "bf16"):
+        agent = DQNAgent(NatureCNN(4, 4), NatureCNN(4, 4), 4, 1e-3, 0.99, 1.0, 1e-7, device, precision)
+        act, learn = (lambda a=agent: a.greedy(obs[None])), (lambda a=agent: a.update(batch))
+        out[f"forward_batch1_{precision}_ms"] = 1e3 * timed(act, 50, device)
+        out[f"update_batch32_{precision}_ms"] = 1e3 * timed(learn, 20, device)
     replay = ReplayBuffer(50_000, (84, 84), 4, np.dtype(np.uint8))
     for i in range(5_000):
         replay.add(obs[-1], 0, 0.0, False, False, i == 0)
-    sample_s = timed(lambda: replay.sample(32, rng), 50)
-    return {
-        "env_step_ms": 1e3 * env_step_s,
-        "forward_batch1_ms": 1e3 * forward_s,
-        "update_batch32_ms": 1e3 * update_s,
-        "sample_batch32_ms": 1e3 * sample_s,
-    }
+    out["sample_batch32_ms"] = 1e3 * timed(lambda: replay.sample(32, rng), 50, device)
+    return out
 
 
-def bench_training(steps: int, learning_starts: int, precision: str) -> dict[str, float]:
+def bench_training(steps: int, learning_starts: int, precision: str) -> dict[str, Any]:
     """Our trainer on the SB3 peer's work: buffer 50k, update every 4, target 10k, and SB3's
     exploration (random until learning starts; its epsilon has decayed to 0.05 by then)."""
     overrides = [
@@ -98,26 +122,45 @@ def bench_training(steps: int, learning_starts: int, precision: str) -> dict[str
         f"agent.precision={precision}",
     ]
     spec = load_experiment("image-50k-buffer", overrides=overrides)
-    with tempfile.TemporaryDirectory() as tmp:
+    with tempfile.TemporaryDirectory(dir=os.environ.get("BENCH_TMP")) as tmp:
         t = time.perf_counter()
         train(spec, RunFolder.of(tmp, spec.name, 0), progress_bar=False)
         wall_s = time.perf_counter() - t
     return {"steps": steps, "wall_s": wall_s, "steps_per_s": steps / wall_s, "precision": precision}
 
 
-def bench_sb3(steps: int, learning_starts: int) -> dict[str, float] | None:
+def where_time_goes(parts: dict[str, float], run: dict[str, Any], learning_starts: int) -> dict[str, float]:
+    """The run's wall time split by the parts' unit costs: the bound and the shares of it."""
+    steps, precision = run["steps"], run["precision"]
+    acting = steps - learning_starts
+    updates = acting // 4
+    env_s = steps * parts["env_step_ms"] / 1e3
+    forward_s = 0.95 * acting * parts[f"forward_batch1_{precision}_ms"] / 1e3  # greedy 95%
+    update_s = updates * (parts[f"update_batch32_{precision}_ms"] + parts["sample_batch32_ms"]) / 1e3
+    bound_s = env_s + forward_s + update_s
+    wall = run["wall_s"]
+    return {
+        "bound_s": bound_s,
+        "fraction_of_bound": bound_s / wall,
+        "env_share": env_s / wall,
+        "acting_forward_share": forward_s / wall,
+        "update_share": update_s / wall,
+        "other_share": max(0.0, 1 - bound_s / wall),
+    }
+
+
+def bench_sb3(steps: int, learning_starts: int, device: torch.device) -> dict[str, Any] | None:
     try:
         import gymnasium as gym
         from stable_baselines3 import DQN
         from stable_baselines3.common.atari_wrappers import AtariWrapper
+        from stable_baselines3.common.vec_env import DummyVecEnv, VecFrameStack
     except ImportError:
         return None
     import ale_py
 
     gym.register_envs(ale_py)
     env = AtariWrapper(gym.make("BreakoutNoFrameskip-v4"), terminal_on_life_loss=True, clip_reward=False)
-    from stable_baselines3.common.vec_env import DummyVecEnv, VecFrameStack
-
     venv = VecFrameStack(DummyVecEnv([lambda: env]), 4)
     model = DQN(
         "CnnPolicy",
@@ -128,7 +171,7 @@ def bench_sb3(steps: int, learning_starts: int) -> dict[str, float] | None:
         batch_size=32,
         target_update_interval=10_000,
         optimize_memory_usage=False,
-        device="cpu",
+        device=str(device),
         replay_buffer_kwargs={"handle_timeout_termination": False},
         seed=0,
     )
@@ -147,136 +190,143 @@ def bench_replay_memory() -> dict[str, float]:
     }
 
 
-def _fill_like_breakout(replay: ReplayBuffer, rng: np.random.Generator) -> None:
-    """Frames that compress like game screens: mostly flat with a few objects."""
-    frame = np.zeros((84, 84), np.uint8)
-    frame[10:20] = 142
-    for i in range(replay.capacity):
-        if i % 10_000 == 0:
-            frame[40:44, :] = rng.integers(0, 255, (4, 84), dtype=np.uint8)
-        replay.add(frame, i % 4, 0.0, False, False, i == 0)
-
-
-def bench_checkpoint(capacity: int) -> dict[str, float]:
-    """Size on disk and write/load time of a full checkpoint with a full replay."""
-    rng = np.random.default_rng(0)
-    replay = ReplayBuffer(capacity, (84, 84), 4, np.dtype(np.uint8))
-    _fill_like_breakout(replay, rng)
-    net = NatureCNN(4, 4)
+def bench_full_replay(experiment: str) -> dict[str, Any]:
+    """Checkpoint pause, size, verify and load, and a resumed run's peak memory, with the
+    replay of ``experiment`` full; each half in its own process (bench.full_replay)."""
+    out: dict[str, Any] = {"experiment": experiment}
     with tempfile.TemporaryDirectory(dir=os.environ.get("BENCH_TMP")) as tmp:
-        arrays = {f"replay/{k}": v for k, v in replay.state_dict().items()}
-        t = time.perf_counter()
-        c = ck.write_checkpoint(Path(tmp) / "step-0000000001", 1, {"model": net.state_dict()}, arrays, {})
-        write_s = time.perf_counter() - t
-        size = sum(p.stat().st_size for p in c.path.rglob("*") if p.is_file())
-        t = time.perf_counter()
-        v = ck.verify(c.path)
-        loaded = {k: ck.load_array(v, f"replay/{k}") for k in replay.state_dict()}
-        load_s = time.perf_counter() - t
-        assert np.array_equal(loaded["frames"], replay.frames)
-        shutil.rmtree(c.path)
-    return {"capacity": capacity, "write_s": write_s, "load_verify_s": load_s, "size_gb": size / 1e9}
+        for command in ("prepare", "resume"):
+            proc = subprocess.run(
+                [sys.executable, "-m", "bench.full_replay", command, experiment, tmp],
+                capture_output=True,
+                text=True,
+                check=False,
+            )
+            if proc.returncode != 0:
+                raise RuntimeError(f"bench.full_replay {command} {experiment} failed:\n{proc.stderr[-3000:]}")
+            result = json.loads(proc.stdout.strip().splitlines()[-1])
+            out.update({f"{command}_{k}" if k == "frames_checksum" else k: v for k, v in result.items()})
+    out["round_trip_equal"] = out.pop("prepare_frames_checksum") == out.pop("resume_frames_checksum")
+    return out
 
 
-def bench_evaluation() -> dict[str, float]:
-    """16 image episodes (capped at 2,000 steps) of an untrained net: 8 games batched vs 1."""
+def bench_evaluation(episodes: int, device: torch.device) -> dict[str, Any]:
+    """``episodes`` image episodes of one network: 8 games batched on one process per core
+    against one game at a time on one process; both must give the same rewards."""
     from analysis.evaluate import evaluate
     from analysis.protocol import Protocol
 
     spec = load_experiment("smoke-image")
     torch.manual_seed(0)
-    net = NatureCNN(4, 4).eval()
-    protocol = Protocol(episodes=16, max_episode_steps=2_000)
-    out = {}
-    for k in (1, 8):
+    net = NatureCNN(4, 4).to(device).eval()
+    protocol = Protocol(episodes=episodes)
+    cores = len(os.sched_getaffinity(0))
+    runs = {"sequential": (1, 1), "batched": (8, cores)}
+    out: dict[str, Any] = {"episodes": episodes, "batched_games": 8, "batched_workers": cores}
+    rewards = {}
+    for name, (games, workers) in runs.items():
         t = time.perf_counter()
-        episodes = evaluate(spec, net, protocol, torch.device("cpu"), parallel_games=k)
-        out[f"games_{k}_s"] = time.perf_counter() - t
-        out[f"games_{k}_steps"] = sum(e.length_steps for e in episodes)
-    out["speedup"] = out["games_1_s"] / out["games_8_s"]
+        eps = evaluate(spec, net, protocol, device, parallel_games=games, workers=workers)
+        out[f"{name}_s"] = time.perf_counter() - t
+        out[f"{name}_steps"] = sum(e.length_steps for e in eps)
+        rewards[name] = [e.reward for e in eps]
+    out["same_rewards"] = rewards["sequential"] == rewards["batched"]
+    out["mean_reward"] = float(np.mean(rewards["batched"]))
+    out["speedup"] = out["sequential_s"] / out["batched_s"]
     return out
 
 
 def main() -> int:
-    torch.set_num_threads(min(2, os.cpu_count() or 1))
-    results: dict[str, Any] = {
-        "machine": {
-            "cpu": platform.processor() or platform.machine(),
-            "cores": os.cpu_count(),
-            "torch": torch.__version__,
-            "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None,
-        },
-    }
-    steps = int(os.environ.get("BENCH_STEPS", "8000"))
-    starts = int(os.environ.get("BENCH_LEARNING_STARTS", str(steps // 3)))
-    print("bound parts ...", flush=True)
-    results["bound"] = bench_bound()
-    b = results["bound"]
-    bound_step_s = (
-        b["env_step_ms"] + b["forward_batch1_ms"] + (b["update_batch32_ms"] + b["sample_batch32_ms"]) / 4
-    ) / 1e3
-    # the bound of the measured work: random steps before learning_starts, then act + 1/4 update
-    bound_s = starts * b["env_step_ms"] / 1e3 + (steps - starts) * bound_step_s
-    print(f"training {steps} steps (learning starts {starts}) ...", flush=True)
-    results["ours"] = bench_training(steps, starts)
-    results["ours"]["fraction_of_bound"] = bound_s / results["ours"]["wall_s"]
-    if os.environ.get("BENCH_SB3") == "1":
-        print("SB3 on the same work ...", flush=True)
-        sb3 = bench_sb3(steps, starts)
-        results["sb3"] = (
-            sb3 if sb3 is not None else "stable-baselines3 not installed (pip install -e .[bench])"
-        )
-        if sb3 is not None:
-            results["ours_over_sb3_speed"] = results["ours"]["steps_per_s"] / sb3["steps_per_s"]
-    results["replay"] = bench_replay_memory()
-    print("checkpoint with a full 50k replay ...", flush=True)
-    results["checkpoint_50k"] = bench_checkpoint(50_000)
-    if os.environ.get("BENCH_1M") == "1":
-        print("checkpoint with a full 1M replay ...", flush=True)
-        results["checkpoint_1m"] = bench_checkpoint(1_000_000)
-    results["peak_rss_gb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6
-    print("evaluation, batched vs one game ...", flush=True)
-    results["evaluation"] = bench_evaluation()
-    RESULTS.write_text(json.dumps(results, indent=2) + "\n")
-    print(_table(results))
+    device = pick_device("auto")
+    torch.set_num_threads(min(2, len(os.sched_getaffinity(0))))
+    steps = int(os.environ.get("BENCH_STEPS", "30000"))
+    starts = int(os.environ.get("BENCH_LEARNING_STARTS", str(min(10_000, steps // 3))))
+    r: dict[str, Any] = {"machine": machine(device), "work": {"steps": steps, "learning_starts": starts}}
+    print(f"on {r['machine']}", flush=True)
+    print("parts of a step ...", flush=True)
+    r["parts"] = bench_parts(device)
+    for precision in ("bf16", "fp32"):
+        print(f"our trainer, {precision}: {steps} steps (learning starts {starts}) ...", flush=True)
+        run = bench_training(steps, starts, precision)
+        run.update(where_time_goes(r["parts"], run, starts))
+        r[f"ours_{precision}"] = run
+    if os.environ.get("BENCH_SB3", "1") == "1":
+        print("Stable-Baselines3 DQN on the same work ...", flush=True)
+        sb3 = bench_sb3(steps, starts, device)
+        if sb3 is None:
+            r["sb3"] = "stable-baselines3 not installed (pip install -e .[bench])"
+        else:
+            r["sb3"] = sb3
+            for precision in ("bf16", "fp32"):
+                r[f"ours_{precision}_over_sb3_speed"] = (
+                    r[f"ours_{precision}"]["steps_per_s"] / sb3["steps_per_s"]
+                )
+    r["replay"] = bench_replay_memory()
+    experiments = ["image-50k-buffer"] + (
+        ["image-1m-buffer"] if os.environ.get("BENCH_1M", "1") == "1" else []
+    )
+    for exp in experiments:
+        print(f"{exp}: checkpoint and resume with a full replay ...", flush=True)
+        r[f"full_replay_{exp}"] = bench_full_replay(exp)
+    episodes = int(os.environ.get("BENCH_EVAL_EPISODES", "100"))
+    print(f"evaluation of {episodes} episodes, batched vs one game ...", flush=True)
+    r["evaluation"] = bench_evaluation(episodes, device)
+    RESULTS.write_text(json.dumps(r, indent=2) + "\n")
+    print(table(r))
+    print(f"written: {RESULTS}")
     return 0
 
 
-def _table(r: dict[str, Any]) -> str:
-    b, o = r["bound"], r["ours"]
+def table(r: dict[str, Any]) -> str:
+    p, m = r["parts"], r["machine"]
     lines = [
+        f"machine: {m['cpu']}, {m['cores']} cores, torch {m['torch']}, device {m['gpu'] or m['device']}",
+        "",
         "| figure | value |",
         "|---|---|",
-        f"| env step (image, 1 core) | {b['env_step_ms']:.2f} ms |",
-        f"| batch-1 forward | {b['forward_batch1_ms']:.2f} ms |",
-        f"| update, batch 32 (fwd+bwd, target fwd, Adam) | {b['update_batch32_ms']:.1f} ms |",
-        f"| replay sample, batch 32 | {b['sample_batch32_ms']:.2f} ms |",
-        f"| our training: {o['steps']} steps | {o['wall_s']:.0f} s, {o['steps_per_s']:.0f} steps/s, "
-        f"{100 * o['fraction_of_bound']:.0f}% of the bound |",
+        f"| env step (image, one core) | {p['env_step_ms']:.2f} ms |",
+        f"| batch-1 forward, fp32 / bf16 agent | {p['forward_batch1_fp32_ms']:.2f} / "
+        f"{p['forward_batch1_bf16_ms']:.2f} ms |",
+        f"| update, batch 32, fp32 / bf16 | {p['update_batch32_fp32_ms']:.1f} / "
+        f"{p['update_batch32_bf16_ms']:.1f} ms |",
+        f"| replay sample, batch 32 | {p['sample_batch32_ms']:.2f} ms |",
     ]
+    for precision in ("bf16", "fp32"):
+        o = r[f"ours_{precision}"]
+        lines.append(
+            f"| ours ({precision}): {o['steps']:,} steps | {o['wall_s']:.0f} s, "
+            f"{o['steps_per_s']:.0f} steps/s, "
+            f"{100 * o['fraction_of_bound']:.0f}% of the bound (env {100 * o['env_share']:.0f}%, "
+            f"acting {100 * o['acting_forward_share']:.0f}%, update {100 * o['update_share']:.0f}%) |"
+        )
     if isinstance(r.get("sb3"), dict):
         lines.append(
             f"| SB3 DQN, same work | {r['sb3']['wall_s']:.0f} s, {r['sb3']['steps_per_s']:.0f} steps/s |"
         )
-        lines.append(f"| ours / SB3 speed | {r['ours_over_sb3_speed']:.2f}x |")
+        lines.append(
+            f"| ours / SB3 speed | bf16 {r['ours_bf16_over_sb3_speed']:.2f}x, "
+            f"fp32 {r['ours_fp32_over_sb3_speed']:.2f}x |"
+        )
     rp = r["replay"]
     lines.append(
         f"| replay bytes per transition | image {rp['image_bytes_per_transition']:.0f}, "
         f"RAM {rp['ram_bytes_per_transition']:.0f} |"
     )
-    for key in ("checkpoint_50k", "checkpoint_1m"):
+    for key in ("full_replay_image-50k-buffer", "full_replay_image-1m-buffer"):
         if key in r:
-            c = r[key]
+            f = r[key]
             lines.append(
-                f"| checkpoint, full {c['capacity']:,} replay | write {c['write_s']:.1f} s, "
-                f"verify+load {c['load_verify_s']:.1f} s, {c['size_gb']:.2f} GB |"
+                f"| {f['experiment']}, replay full ({f['replay_gb']:.2f} GB) | "
+                f"checkpoint {f['size_gb']:.3f} GB, "
+                f"training pauses {f['checkpoint_pause_s']:.1f} s, verify {f['verify_s']:.1f} s + load "
+                f"{f['load_s']:.1f} s, resumed run peak RSS {f['peak_rss_gb']:.2f} GB |"
             )
     e = r["evaluation"]
     lines.append(
-        f"| evaluation, 16 episodes: 8 games batched vs 1 | {e['games_8_s']:.1f} s vs "
-        f"{e['games_1_s']:.1f} s ({e['speedup']:.2f}x) |"
+        f"| evaluation, {e['episodes']} episodes: {e['batched_games']} games on {e['batched_workers']} "
+        f"processes vs 1 game | {e['batched_s']:.0f} s vs {e['sequential_s']:.0f} s ({e['speedup']:.2f}x, "
+        f"same rewards: {e['same_rewards']}) |"
     )
-    lines.append(f"| peak RSS of the bench | {r['peak_rss_gb']:.2f} GB |")
     return "\n".join(lines)
 
 
