@@ -6,6 +6,7 @@ sync, log, checkpoint. The trainer alone owns the run folder's checkpoints and m
 
 from __future__ import annotations
 
+import ctypes
 import json
 import logging
 import os
@@ -30,6 +31,8 @@ from dqn_core.schedules import epsilon_at, is_checkpoint_step
 from jobs.spec import ExperimentSpec
 
 log = logging.getLogger(__name__)
+
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3  # mallopt parameters, from glibc's malloc.h
 
 
 @dataclass(frozen=True)
@@ -72,14 +75,33 @@ def threads_for(spec: ExperimentSpec) -> int:
     return spec.agent.torch_threads or max(1, min(spec.resources.cpus, len(os.sched_getaffinity(0))))
 
 
+def keep_freed_memory() -> None:
+    """Ask glibc to keep freed memory for reuse instead of handing it back to the OS: each
+    update allocates ~10 MB of activations and gradients, and without this every update pays
+    ~2,500 page faults (~20% of an update here, make bench). Allocations above 32 MB (the
+    replay) are still mapped and released on their own. A no-op where libc is not glibc."""
+    if not sys.platform.startswith("linux"):
+        return
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+        libc.mallopt(_M_MMAP_THRESHOLD, 32 << 20)  # glibc's largest
+        libc.mallopt(_M_TRIM_THRESHOLD, 1 << 30)
+    except (OSError, AttributeError):
+        log.debug("mallopt unavailable; page faults per update stay")
+
+
 def configure_torch(spec: ExperimentSpec) -> None:
     """Seed torch, fix its thread count and choose deterministic kernels before any network
     exists. The thread count is set every time (CPU reductions depend on it), so a resumed
     attempt computes exactly like the first one on the same kind of machine."""
     torch.set_num_threads(threads_for(spec))
+    keep_freed_memory()
     if spec.agent.deterministic:
         os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
         torch.use_deterministic_algorithms(True)
+        # no NaN-filling of fresh tensors: no kernel here reads memory it did not write, and
+        # the filling costs ~10% of an update (make bench)
+        torch.utils.deterministic.fill_uninitialized_memory = False
     torch.manual_seed(spec.seed)
 
 
