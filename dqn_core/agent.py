@@ -48,8 +48,8 @@ class DQNAgent:
         self.num_actions = num_actions
         self.gamma = gamma
         self.max_grad_norm = max_grad_norm
-        # fused: one kernel for the whole update; 1.1 ms against 5.7 ms (foreach) for the
-        # Nature CNN on this CPU (make bench), and the same on CUDA
+        # fused: one kernel for the whole step; 1.1 ms against 5.7 ms (foreach) for the
+        # Nature CNN on this CPU, timed on its own; fused Adam exists on CUDA too
         self.optimizer = torch.optim.Adam(
             self.online.parameters(), lr=learning_rate, eps=adam_eps, fused=True
         )
