@@ -67,6 +67,12 @@ def fill(replay: ReplayBuffer, tape: dict[str, np.ndarray]) -> None:
     replay.load_state_dict(state)
 
 
+def _checksum(replay: ReplayBuffer) -> int:
+    """A cheap fingerprint of every frame (a sum of 8-byte words, wrapping), to compare the
+    replay before writing and after loading without holding a second copy."""
+    return int(replay.frames.reshape(-1).view(np.uint64).sum(dtype=np.uint64))
+
+
 def spec_for(experiment: str) -> ExperimentSpec:
     capacity = load_experiment(experiment).replay.capacity
     return load_experiment(
@@ -98,7 +104,7 @@ def prepare(experiment: str, root: Path) -> dict[str, float]:
         "replay_gb": pieces.replay.nbytes / 1e9,
         "checkpoint_pause_s": pause_s,
         "size_gb": sum(p.stat().st_size for p in folder.rglob("*") if p.is_file()) / 1e9,
-        "frames_checksum": int(pieces.replay.frames.reshape(-1).view(np.uint64).sum(dtype=np.uint64)),
+        "frames_checksum": _checksum(pieces.replay),
     }
 
 
@@ -113,7 +119,7 @@ def resume(experiment: str, root: Path) -> dict[str, float]:
     t = time.perf_counter()
     restore(latest, pieces)
     load_s = time.perf_counter() - t
-    checksum = int(pieces.replay.frames.reshape(-1).view(np.uint64).sum(dtype=np.uint64))
+    checksum = _checksum(pieces.replay)
     del pieces
     gc.collect()
     t = time.perf_counter()
