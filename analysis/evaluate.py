@@ -20,7 +20,7 @@ import torch
 
 from analysis.protocol import Protocol
 from dqn_core.envs import make_env
-from dqn_core.networks import build_q_network
+from dqn_core.networks import build_q_network, place
 from jobs.spec import ExperimentSpec
 
 
@@ -42,7 +42,7 @@ def load_network(spec: ExperimentSpec, model_state: dict[str, Any], device: torc
         spec.env.observation, probe.num_actions, probe.obs_shape, spec.agent.mlp_hidden_sizes
     )
     net.load_state_dict(model_state)
-    return net.to(device).eval(), probe
+    return place(net, device).eval(), probe
 
 
 def make_eval_env(spec: ExperimentSpec, protocol: Protocol) -> Any:

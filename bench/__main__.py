@@ -26,10 +26,10 @@ import torch
 
 from dqn_core.agent import DQNAgent
 from dqn_core.envs import BreakoutEnv
-from dqn_core.networks import NatureCNN
+from dqn_core.networks import NatureCNN, place
 from dqn_core.replay import Batch, ReplayBuffer
 from dqn_core.run_folder import RunFolder
-from dqn_core.trainer import pick_device, train
+from dqn_core.trainer import bf16_native, pick_device, train
 from jobs.catalogue import load_experiment
 
 RESULTS = Path(__file__).parent / "results.json"
@@ -69,6 +69,7 @@ def machine(device: torch.device) -> dict[str, Any]:
         "torch": torch.__version__,
         "device": str(device),
         "gpu": torch.cuda.get_device_name(device) if device.type == "cuda" else None,
+        "bf16_native": bf16_native(device),
     }
 
 
@@ -218,7 +219,7 @@ def bench_evaluation(episodes: int, device: torch.device) -> dict[str, Any]:
 
     spec = load_experiment("smoke-image")
     torch.manual_seed(0)
-    net = NatureCNN(4, 4).to(device).eval()
+    net = place(NatureCNN(4, 4), device).eval()
     protocol = Protocol(episodes=episodes)
     cores = len(os.sched_getaffinity(0))
     runs = {"sequential": (1, 1), "batched": (8, cores)}
@@ -245,7 +246,9 @@ def main() -> int:
     print(f"on {r['machine']}", flush=True)
     print("parts of a step ...", flush=True)
     r["parts"] = bench_parts(device)
-    for precision in ("bf16", "fp32"):
+    # without bf16 units the trainer itself runs a bf16 spec in fp32: nothing more to time
+    precisions = ("bf16", "fp32") if r["machine"]["bf16_native"] else ("fp32",)
+    for precision in precisions:
         print(f"our trainer, {precision}: {steps} steps (learning starts {starts}) ...", flush=True)
         run = bench_training(steps, starts, precision)
         run.update(where_time_goes(r["parts"], run, starts))
@@ -257,7 +260,7 @@ def main() -> int:
             r["sb3"] = "stable-baselines3 not installed (pip install -e .[bench])"
         else:
             r["sb3"] = sb3
-            for precision in ("bf16", "fp32"):
+            for precision in precisions:
                 r[f"ours_{precision}_over_sb3_speed"] = (
                     r[f"ours_{precision}"]["steps_per_s"] / sb3["steps_per_s"]
                 )
@@ -291,7 +294,11 @@ def table(r: dict[str, Any]) -> str:
         f"{p['update_batch32_bf16_ms']:.1f} ms |",
         f"| replay sample, batch 32 | {p['sample_batch32_ms']:.2f} ms |",
     ]
+    if not m["bf16_native"]:
+        lines.append("| ours (bf16) | not run: no bf16 units here, so the trainer keeps fp32 |")
     for precision in ("bf16", "fp32"):
+        if f"ours_{precision}" not in r:
+            continue
         o = r[f"ours_{precision}"]
         lines.append(
             f"| ours ({precision}): {o['steps']:,} steps | {o['wall_s']:.0f} s, "
@@ -303,10 +310,8 @@ def table(r: dict[str, Any]) -> str:
         lines.append(
             f"| SB3 DQN, same work | {r['sb3']['wall_s']:.0f} s, {r['sb3']['steps_per_s']:.0f} steps/s |"
         )
-        lines.append(
-            f"| ours / SB3 speed | bf16 {r['ours_bf16_over_sb3_speed']:.2f}x, "
-            f"fp32 {r['ours_fp32_over_sb3_speed']:.2f}x |"
-        )
+        ratios = [(p, r.get(f"ours_{p}_over_sb3_speed")) for p in ("bf16", "fp32")]
+        lines.append("| ours / SB3 speed | " + ", ".join(f"{p} {x:.2f}x" for p, x in ratios if x) + " |")
     rp = r["replay"]
     lines.append(
         f"| replay bytes per transition | image {rp['image_bytes_per_transition']:.0f}, "

@@ -11,6 +11,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from dqn_core.networks import place
 from dqn_core.replay import Batch
 
 
@@ -39,10 +40,8 @@ class DQNAgent:
     ) -> None:
         self.device = device
         self.precision = precision
-        # bf16: oneDNN's AMX kernels want NHWC; a no-op for networks without 4-d weights
-        layout = torch.channels_last if precision == "bf16" else torch.contiguous_format
-        self.online = online.to(device, memory_format=layout)
-        self.target = target.to(device, memory_format=layout)
+        self.online = place(online, device, precision)
+        self.target = place(target, device, precision)
         self.target.load_state_dict(self.online.state_dict())
         self.target.requires_grad_(False)
         self.num_actions = num_actions

@@ -7,6 +7,19 @@ import torch
 from torch import nn
 
 
+def fp32_head(body: nn.Sequential, x: torch.Tensor) -> torch.Tensor:
+    """``body(x)`` with its last layer, the Q-value head, outside any autocast: bf16's 8-bit
+    mantissa would round Q-values near 100 to steps of 0.5, coarser than the gaps between
+    actions that greedy acting and the TD error depend on. Plain ``body(x)`` in fp32."""
+    *features, head = body  # unpacking, not slicing: a slice builds a new module (56 us)
+    for layer in features:
+        x = layer(x)
+    if not torch.is_autocast_enabled(x.device.type):
+        return head(x)
+    with torch.autocast(x.device.type, enabled=False):
+        return head(x.float())
+
+
 class NatureCNN(nn.Module):
     """Mnih et al. (2015) / the paper: 3 convs, dense 512, one output per action."""
 
@@ -26,7 +39,7 @@ class NatureCNN(nn.Module):
         )
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        return self.body(obs.float() / 255.0)
+        return fp32_head(self.body, obs.float() / 255.0)
 
 
 class Mlp(nn.Module):
@@ -51,7 +64,15 @@ class Mlp(nn.Module):
         if self.unpack_bits:
             bits = (obs.unsqueeze(-1) >> self._shifts) & 1
             obs = bits.flatten(1)
-        return self.body(obs.float())
+        return fp32_head(self.body, obs.float())
+
+
+def place(net: nn.Module, device: torch.device, precision: str = "fp32") -> nn.Module:
+    """``net`` on ``device`` in the layout its convolutions run fastest in: channels-last on
+    the CPU (oneDNN's native layout: 5% off an fp32 update, make bench) and for bf16 (AMX,
+    tensor cores); NCHW for fp32 on CUDA. A no-op layout change for networks without convs."""
+    fast = device.type == "cpu" or precision == "bf16"
+    return net.to(device, memory_format=torch.channels_last if fast else torch.contiguous_format)
 
 
 def build_q_network(

@@ -15,6 +15,7 @@ import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
@@ -70,6 +71,42 @@ def pick_device(choice: str) -> torch.device:
     return torch.device("cpu")
 
 
+def cpu_flags() -> set[str]:
+    """The CPU feature flags Linux reports (empty elsewhere, or if /proc is unreadable)."""
+    try:
+        text = Path("/proc/cpuinfo").read_text(encoding="ascii", errors="replace")
+    except OSError:
+        return set()
+    for line in text.splitlines():
+        if line.startswith("flags"):
+            return set(line.split(":", 1)[1].split())
+    return set()
+
+
+def bf16_native(device: torch.device) -> bool:
+    """Whether bf16 runs on units built for it: bf16 tensor cores on CUDA, AMX or AVX512-BF16
+    on the CPU. Without them oneDNN has no bf16 convolution and torch takes a reference kernel
+    instead: 311 ms per update against 49 ms in fp32 on an AVX2 EPYC (measured here)."""
+    if device.type == "cuda":
+        return torch.cuda.is_bf16_supported()
+    return bool(cpu_flags() & {"amx_bf16", "avx512_bf16"})
+
+
+def precision_for(requested: Literal["fp32", "bf16"], device: torch.device) -> Literal["fp32", "bf16"]:
+    """``agent.precision``, or fp32 with a warning where bf16 would be slower than fp32."""
+    if requested == "bf16" and not bf16_native(device):
+        where = (
+            torch.cuda.get_device_name(device)
+            if device.type == "cuda"
+            else "this CPU (no AMX or AVX512-BF16)"
+        )
+        log.warning(
+            "agent.precision=bf16, but %s has no bf16 units: the update runs in fp32, faster here", where
+        )
+        return "fp32"
+    return requested
+
+
 def threads_for(spec: ExperimentSpec) -> int:
     """``agent.torch_threads``, else the job's CPUs capped by the cores this process may use."""
     return spec.agent.torch_threads or max(1, min(spec.resources.cpus, len(os.sched_getaffinity(0))))
@@ -116,10 +153,6 @@ def build(spec: ExperimentSpec, device: torch.device) -> Pieces:
     online = build_network(spec, env.num_actions, env.obs_shape)
     target = build_network(spec, env.num_actions, env.obs_shape)
     a = spec.agent
-    precision = a.precision
-    if precision == "bf16" and device.type == "cuda" and not torch.cuda.is_bf16_supported():
-        log.warning("%s has no bf16 support: the update runs in fp32", torch.cuda.get_device_name(device))
-        precision = "fp32"
     agent = DQNAgent(
         online,
         target,
@@ -129,7 +162,7 @@ def build(spec: ExperimentSpec, device: torch.device) -> Pieces:
         a.max_grad_norm,
         a.adam_eps,
         device,
-        precision,
+        precision_for(a.precision, device),
     )
     stack = env.obs_shape[0] if e.observation == "image" else 1
     frame_shape = env.obs_shape[1:] if e.observation == "image" else env.obs_shape
@@ -166,7 +199,7 @@ def train(
         log.info("resumed from %s at step %d", latest.path.name, c.step)
     else:
         c, obs = Counters(), env.reset()
-        log.info("starting %s seed %d on %s", spec.name, spec.seed, device)
+        log.info("starting %s seed %d on %s (%s)", spec.name, spec.seed, device, agent.precision)
 
     metrics = MetricsLog(run.metrics_jsonl, run.tensorboard, resume_step=c.step)
     bar = _progress_bar(progress_bar, c.step, sch.total_steps)

@@ -53,7 +53,8 @@ class AgentSpec(_Frozen):
     precision: Literal["fp32", "bf16"] = Field(
         "fp32",
         description="bf16: the update's forward passes run under bf16 autocast (AMX on recent Xeons, "
-        "tensor cores on CUDA) with channels-last images; weights, Adam, loss and acting stay fp32.",
+        "tensor cores on CUDA); weights, the Q-value head, Adam, loss and acting stay fp32. Where "
+        "there are no bf16 units the trainer keeps fp32 (bf16 would be 6x slower there) and says so.",
     )
 
 

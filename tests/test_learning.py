@@ -5,6 +5,7 @@ import pytest
 import torch
 
 from dqn_core import checkpoint as ck
+from dqn_core import trainer
 from dqn_core.envs import CartPoleEnv
 from dqn_core.run_folder import RunFolder
 from dqn_core.trainer import build_network, train
@@ -29,11 +30,14 @@ def greedy_returns(net: torch.nn.Module, games: int, seed: int) -> list[float]:
 
 
 @pytest.mark.parametrize("precision", ["fp32", "bf16"])
-def test_dqn_solves_cartpole(tmp_path, precision):
-    """fp32 is the reference; bf16 is the fast path, which must learn just as well."""
+def test_dqn_solves_cartpole(tmp_path, monkeypatch, caplog, precision):
+    """fp32 is the reference; bf16 is the fast path, which must learn just as well. bf16 is
+    forced on, so it is tested on CPUs the trainer would keep in fp32 (an MLP is cheap there)."""
+    monkeypatch.setattr(trainer, "bf16_native", lambda device: True)
     spec = load_experiment("cartpole", overrides=[f"agent.precision={precision}"])
     run = RunFolder.of(tmp_path, spec.name, spec.seed)
     assert train(spec, run).status == "finished"
+    assert f"({precision})" in caplog.text  # the run said which precision it trained in
     means = {}
     for d in sorted(ck.committed_dirs(run.checkpoints), key=lambda p: p.name):
         c = ck.verify(d)

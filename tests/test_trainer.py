@@ -5,6 +5,7 @@ import json
 import pytest
 import torch
 
+from dqn_core import trainer
 from dqn_core.run_folder import RunFolder
 from dqn_core.trainer import train
 from tests.conftest import small_spec
@@ -24,10 +25,17 @@ def stop_after(n_calls: int):
     return should_stop
 
 
-@pytest.mark.parametrize("name", ["smoke-ram", "smoke-image"])
-def test_interrupted_and_resumed_equals_uninterrupted(tmp_path, name):
+@pytest.mark.parametrize(
+    ("name", "precision"), [("smoke-ram", "fp32"), ("smoke-image", "bf16"), ("smoke-ram", "bf16")]
+)
+def test_interrupted_and_resumed_equals_uninterrupted(tmp_path, monkeypatch, name, precision):
+    """smoke-image takes bf16 where the machine has bf16 units, else fp32; smoke-ram in bf16
+    forces autocast on (cheap for an MLP on any CPU), so bf16 resumes are always tested."""
+    if name == "smoke-ram" and precision == "bf16":
+        monkeypatch.setattr(trainer, "bf16_native", lambda device: True)
     spec = small_spec(
         name,
+        agent__precision=precision,
         schedule__total_steps=1_200,
         schedule__learning_starts=300,
         checkpoint__dense_every_steps=400,
@@ -74,6 +82,24 @@ def test_resume_continues_from_the_checkpoint_step_and_a_finished_run_says_so(tm
     assert counters["step"] == 900 and counters["updates"] == (900 - 100) // 4 + 1
     assert counters["lives_lost"] >= counters["games"] >= 1
     assert train(spec, run).status == "already_finished"
+
+
+@pytest.mark.parametrize(
+    ("flags", "expected"),
+    [({"avx2", "fma"}, "fp32"), ({"avx2", "avx512f", "avx512_bf16"}, "bf16"), ({"avx2", "amx_bf16"}, "bf16")],
+)
+def test_bf16_only_on_a_cpu_with_bf16_units(monkeypatch, caplog, flags, expected):
+    """Without AMX or AVX512-BF16, torch's bf16 convolution is a reference kernel 6x slower
+    than fp32, so the trainer keeps fp32 and says so."""
+    monkeypatch.setattr(trainer, "cpu_flags", lambda: flags)
+    spec = small_spec("smoke-image")
+    assert spec.agent.precision == "bf16"
+    caplog.clear()
+    pieces = trainer.build(spec, torch.device("cpu"))
+    assert pieces.agent.precision == expected
+    assert ("no bf16 units" in caplog.text) == (expected == "fp32")
+    conv = pieces.agent.online.body[0].weight  # channels-last on the CPU in both precisions
+    assert conv.is_contiguous(memory_format=torch.channels_last)
 
 
 def test_run_folder_layout(tmp_path):
