@@ -29,7 +29,7 @@ from dqn_core.envs import BreakoutEnv
 from dqn_core.networks import NatureCNN, place
 from dqn_core.replay import Batch, ReplayBuffer
 from dqn_core.run_folder import RunFolder
-from dqn_core.trainer import bf16_native, pick_device, train
+from dqn_core.trainer import bf16_native, cpu_info, pick_device, train
 from jobs.catalogue import load_experiment
 
 RESULTS = Path(__file__).parent / "results.json"
@@ -55,16 +55,8 @@ def timed(fn: Callable[[], object], repeat: int, device: torch.device) -> float:
 
 
 def machine(device: torch.device) -> dict[str, Any]:
-    cpu = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
     return {
-        "cpu": cpu,
+        "cpu": cpu_info("model name") or platform.processor() or platform.machine(),
         "cores": len(os.sched_getaffinity(0)),
         "torch": torch.__version__,
         "device": str(device),

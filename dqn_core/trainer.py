@@ -71,16 +71,21 @@ def pick_device(choice: str) -> torch.device:
     return torch.device("cpu")
 
 
-def cpu_flags() -> set[str]:
-    """The CPU feature flags Linux reports (empty elsewhere, or if /proc is unreadable)."""
+def cpu_info(field: str) -> str:
+    """A field of the first CPU in Linux's /proc/cpuinfo ("" elsewhere or if unreadable)."""
     try:
         text = Path("/proc/cpuinfo").read_text(encoding="ascii", errors="replace")
     except OSError:
-        return set()
+        return ""
     for line in text.splitlines():
-        if line.startswith("flags"):
-            return set(line.split(":", 1)[1].split())
-    return set()
+        if line.startswith(field):
+            return line.split(":", 1)[1].strip()
+    return ""
+
+
+def cpu_flags() -> set[str]:
+    """The CPU feature flags Linux reports (empty elsewhere)."""
+    return set(cpu_info("flags").split())
 
 
 def bf16_native(device: torch.device) -> bool:
