@@ -48,7 +48,13 @@ def load_network(spec: ExperimentSpec, model_state: dict[str, Any], device: torc
 def make_eval_env(spec: ExperimentSpec, protocol: Protocol) -> Any:
     e = spec.env
     return make_env(
-        e.observation, 0, protocol.noop_max, e.frame_skip, e.frame_stack, protocol.max_episode_steps
+        e.observation,
+        0,
+        protocol.noop_max,
+        e.frame_skip,
+        e.frame_stack,
+        protocol.max_episode_steps,
+        e.stack_padding,  # the agent sees a game's first stack as it did in training
     )
 
 

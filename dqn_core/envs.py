@@ -14,6 +14,9 @@ from typing import Any, Literal, Protocol
 import numpy as np
 
 Observation = Literal["image", "ram", "cartpole"]
+# How a game's first stack is filled before it holds ``frame_stack`` frames: "zeros" (Dopamine,
+# SB3) or "repeat", the first frame repeated (gym's FrameStack, which the paper used).
+StackPadding = Literal["zeros", "repeat"]
 
 # Breakout's minimal action set is NOOP, FIRE, RIGHT, LEFT. The RAM agent drops FIRE.
 ALE_FIRE = 1
@@ -65,6 +68,7 @@ class BreakoutEnv:
         frame_skip: int = 4,
         frame_stack: int = 4,
         max_episode_steps: int | None = None,
+        stack_padding: StackPadding = "zeros",
     ) -> None:
         import ale_py
         import gymnasium as gym
@@ -75,6 +79,7 @@ class BreakoutEnv:
         self.frame_skip = frame_skip
         self.noop_max = noop_max
         self.max_episode_steps = max_episode_steps
+        self.stack_padding = stack_padding
         self._actions = IMAGE_ACTIONS if observation == "image" else RAM_ACTIONS
         self.num_actions = len(self._actions)
         obs_type = "grayscale" if observation == "image" else "ram"
@@ -113,9 +118,7 @@ class BreakoutEnv:
         """Start a new game (no-op start, then FIRE) and return the first observation; a
         ``seed`` reseeds the emulator and the no-op RNG first (one seed per evaluation game)."""
         if self._pre is not None:
-            frame, _ = self._pre.reset(seed=seed)
-            self._stack[:] = 0
-            self._stack[-1] = frame
+            self._pre.reset(seed=seed)
         else:
             self._base.reset(seed=seed)
             noops = int(self._base.np_random.integers(1, self.noop_max + 1)) if self.noop_max else 0
@@ -124,6 +127,10 @@ class BreakoutEnv:
         self._lives = self.ale.lives()
         self._episode_steps = 0
         self._raw_step(ALE_FIRE)
+        if self._pre is not None:  # the game's first stack: the frame after FIRE, padded
+            frame = self._stack[-1].copy()
+            self._stack[:] = frame if self.stack_padding == "repeat" else 0
+            self._stack[-1] = frame
         return self._observe()
 
     def step(self, action: int) -> StepResult:
@@ -262,8 +269,11 @@ def make_env(
     frame_skip: int = 4,
     frame_stack: int = 4,
     max_episode_steps: int | None = None,
+    stack_padding: StackPadding = "zeros",
 ) -> BreakoutEnv | CartPoleEnv:
     """Build the environment an ``env.observation`` names."""
     if observation == "cartpole":
         return CartPoleEnv(seed, max_episode_steps)
-    return BreakoutEnv(observation, seed, noop_max, frame_skip, frame_stack, max_episode_steps)
+    return BreakoutEnv(
+        observation, seed, noop_max, frame_skip, frame_stack, max_episode_steps, stack_padding
+    )

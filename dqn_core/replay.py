@@ -4,13 +4,15 @@ Slot ``i`` holds the newest frame of the observation an action was taken in, wit
 its reward and flags. The next observation's newest frame is slot ``i + 1``; a game's last slot
 (``last``) holds only its final frame, so truncated transitions can still bootstrap. A stack
 for slot ``i`` is frames ``i-S+1 .. i`` with every frame from before the newest ``first`` slot
-zeroed, so no frame of an earlier game leaks in. ``terminated`` (a lost life or the game's end)
-and ``truncated`` are kept apart.
+zeroed (``padding="zeros"``) or replaced by the game's first frame (``"repeat"``), as the env
+padded it when the agent acted, so no frame of an earlier game leaks in. ``terminated`` (a lost
+life or the game's end) and ``truncated`` are kept apart.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 
@@ -31,11 +33,19 @@ class Batch:
 class ReplayBuffer:
     """Circular store of ``capacity`` slots; ``stack`` frames per observation (1 = no stacking)."""
 
-    def __init__(self, capacity: int, frame_shape: tuple[int, ...], stack: int, dtype: np.dtype) -> None:
+    def __init__(
+        self,
+        capacity: int,
+        frame_shape: tuple[int, ...],
+        stack: int,
+        dtype: np.dtype,
+        padding: Literal["zeros", "repeat"] = "zeros",
+    ) -> None:
         if capacity <= stack:
             raise ValueError(f"capacity must exceed the stack size {stack}, got {capacity}")
         self.capacity = capacity
         self.stack = stack
+        self.padding = padding
         self.frames = np.zeros((capacity, *frame_shape), dtype=dtype)
         self.actions = np.zeros(capacity, dtype=np.uint8)
         self.rewards = np.zeros(capacity, dtype=np.float32)
@@ -107,7 +117,12 @@ class ReplayBuffer:
         first = self.first[slots]
         # frame k is from an earlier game when some slot after it (k+1 .. S-1) starts a game
         later_first = np.flip(np.logical_or.accumulate(np.flip(first[:, 1:], 1), 1), 1)
-        obs[:, :-1][later_first] = 0
+        if self.padding == "zeros":
+            obs[:, :-1][later_first] = 0
+            return obs
+        for k in range(self.stack - 2, -1, -1):  # right to left: the game's first frame moves left
+            rows = later_first[:, k]
+            obs[rows, k] = obs[rows, k + 1]
         return obs
 
     def sample(self, batch_size: int, rng: np.random.Generator) -> Batch:

@@ -154,7 +154,15 @@ def build_network(spec: ExperimentSpec, num_actions: int, obs_shape: tuple[int, 
 def build(spec: ExperimentSpec, device: torch.device) -> Pieces:
     """The composition root: env, networks, agent, replay and the run's RNG."""
     e = spec.env
-    env = make_env(e.observation, spec.seed, e.noop_max, e.frame_skip, e.frame_stack, e.max_episode_steps)
+    env = make_env(
+        e.observation,
+        spec.seed,
+        e.noop_max,
+        e.frame_skip,
+        e.frame_stack,
+        e.max_episode_steps,
+        e.stack_padding,
+    )
     online = build_network(spec, env.num_actions, env.obs_shape)
     target = build_network(spec, env.num_actions, env.obs_shape)
     a = spec.agent
@@ -171,7 +179,7 @@ def build(spec: ExperimentSpec, device: torch.device) -> Pieces:
     )
     stack = env.obs_shape[0] if e.observation == "image" else 1
     frame_shape = env.obs_shape[1:] if e.observation == "image" else env.obs_shape
-    replay = ReplayBuffer(spec.replay.capacity, frame_shape, stack, env.obs_dtype)
+    replay = ReplayBuffer(spec.replay.capacity, frame_shape, stack, env.obs_dtype, e.stack_padding)
     rng = np.random.default_rng([spec.seed, 0xD9])
     return Pieces(env, agent, replay, rng)
 

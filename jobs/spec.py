@@ -28,6 +28,11 @@ class EnvSpec(_Frozen):
     max_episode_steps: int | None = Field(
         None, gt=0, description="Truncate a training game after this many agent steps (None: never)."
     )
+    stack_padding: Literal["zeros", "repeat"] = Field(
+        "zeros",
+        description="How a game's first image stack is filled: zeros (Dopamine, SB3) or the first "
+        "frame repeated (gym's FrameStack, which the paper used). Evaluation pads as training did.",
+    )
 
 
 class AgentSpec(_Frozen):

@@ -50,7 +50,9 @@ def check_run_folder(spec: ExperimentSpec, runs_root: Path) -> tuple[RunFolder, 
     folder whose spec.json differs: one run folder, one spec. Writes nothing."""
     run = RunFolder.of(runs_root, spec.name, spec.seed)
     if run.spec_path.exists():
-        existing = json.loads(run.spec_path.read_text())
+        # read through today's model: a field added since, at its default, is no difference
+        stored = ExperimentSpec.model_validate(json.loads(run.spec_path.read_text()))
+        existing = stored.model_dump(mode="json")
         if existing != spec.model_dump(mode="json"):
             changed = sorted(_diff(existing, spec.model_dump(mode="json")))
             raise SpecError(

@@ -95,3 +95,42 @@ def test_image_transition_costs_about_one_frame():
     per_slot = rb.nbytes / rb.capacity
     assert per_slot <= 7.2 * 1024
     assert per_slot >= 84 * 84
+
+
+def test_repeat_padding_fills_with_the_games_first_frame():
+    rb = ReplayBuffer(50, (2, 2), 4, np.dtype(np.uint8), padding="repeat")
+    fill(rb, [2, 5, 1, 7])
+    fast = rb.stacked(np.arange(rb.size))
+    np.testing.assert_array_equal(fast[3][:, 0, 0], [4, 4, 4, 4])  # a game's first stack
+    np.testing.assert_array_equal(fast[4][:, 0, 0], [4, 4, 4, 5])
+    np.testing.assert_array_equal(fast[5][:, 0, 0], [4, 4, 5, 6])
+    np.testing.assert_array_equal(fast[7][:, 0, 0], [5, 6, 7, 8])  # a full history: unchanged
+
+
+@pytest.mark.parametrize("padding", ["zeros", "repeat"])
+def test_replayed_stacks_equal_what_the_env_showed_the_agent(padding):
+    """The trainer stores newest frames only; every stack rebuilt from them must be the very
+    observation the agent acted on, across game ends and lost lives (real Breakout)."""
+    from dqn_core.envs import BreakoutEnv
+
+    env = BreakoutEnv("image", seed=3, max_episode_steps=60, stack_padding=padding)
+    rb = ReplayBuffer(400, (84, 84), 4, np.dtype(np.uint8), padding=padding)
+    rng = np.random.default_rng(0)
+    seen, obs, first = [], env.reset(), True
+    if padding == "repeat":
+        assert (obs == obs[-1]).all() and obs.any()
+    else:
+        assert not obs[:-1].any()
+    while len(seen) < 300:
+        action = int(rng.integers(env.num_actions))
+        r = env.step(action)
+        seen.append((rb.cursor, obs))
+        rb.add(env.newest_frame(obs), action, r.reward, r.life_lost, r.truncated, first)
+        first = False
+        if r.game_over or r.truncated:
+            rb.add_last(env.newest_frame(r.obs))
+            obs, first = env.reset(), True
+        else:
+            obs = r.obs
+    slots = np.array([s for s, _ in seen])
+    np.testing.assert_array_equal(rb.stacked(slots), np.stack([o for _, o in seen]))
