@@ -23,8 +23,11 @@ BY ?= lives
 MAX_EPISODE_STEPS ?=
 PYTEST_ARGS ?=
 
+# User values reach the commands as environment variables ("$$VAR"), never pasted into the
+# shell line: a quote, $ or ; in OVERRIDES is text for the spec parser, not shell syntax.
+export EXP SEED SEEDS OVERRIDES CLUSTER RUNS RESULTS EPISODES EXPS BY MAX_EPISODE_STEPS
 WAIT_FLAG := $(if $(filter 1 yes true,$(WAIT)),--wait)
-RUN_ARGS := --runs "$(RUNS)" $(if $(EXP),--exp "$(EXP)") $(if $(SEED),--seed "$(SEED)")
+RUN_ARGS := --runs "$$RUNS" $(if $(EXP),--exp "$$EXP") $(if $(SEED),--seed "$$SEED")
 
 .PHONY: help venv submit status logs cancel test lint slurm-up analyze compare videos bench
 
@@ -42,11 +45,11 @@ $(VENV)/.installed: pyproject.toml
 venv: $(VENV)/.installed
 
 submit: venv
-	@$(PY) -m jobs submit --exp "$(EXP)" --runs "$(RUNS)" --cluster "$(CLUSTER)" $(WAIT_FLAG) \
-		$(if $(SEED),--seed "$(SEED)") $(if $(SEEDS),--seeds "$(SEEDS)") --overrides "$(OVERRIDES)"
+	@$(PY) -m jobs submit --exp "$$EXP" --runs "$$RUNS" --cluster "$$CLUSTER" $(WAIT_FLAG) \
+		$(if $(SEED),--seed "$$SEED") $(if $(SEEDS),--seeds "$$SEEDS") --overrides "$$OVERRIDES"
 
 status: venv
-	@$(PY) -m jobs status --runs "$(RUNS)"
+	@$(PY) -m jobs status --runs "$$RUNS"
 
 logs: venv
 	@$(PY) -m jobs logs $(RUN_ARGS)
@@ -64,15 +67,15 @@ slurm-up:
 	@bash scripts/slurm-up.sh
 
 analyze: venv
-	@$(PY) -m analysis evaluate $(RUN_ARGS) --results "$(RESULTS)" --episodes "$(EPISODES)" --cluster "$(CLUSTER)" $(WAIT_FLAG) \
-		$(if $(MAX_EPISODE_STEPS),--max-episode-steps "$(MAX_EPISODE_STEPS)")
+	@$(PY) -m analysis evaluate $(RUN_ARGS) --results "$$RESULTS" --episodes "$$EPISODES" --cluster "$$CLUSTER" \
+		$(WAIT_FLAG) $(if $(MAX_EPISODE_STEPS),--max-episode-steps "$$MAX_EPISODE_STEPS")
 
 compare: venv
-	@$(PY) -m analysis compare --exps "$(EXPS)" --by "$(BY)" --results "$(RESULTS)"
+	@$(PY) -m analysis compare --exps "$$EXPS" --by "$$BY" --results "$$RESULTS"
 
 videos: venv
-	@$(PY) -m analysis videos $(RUN_ARGS) --results "$(RESULTS)" --episodes "$(EPISODES)" \
-		$(if $(MAX_EPISODE_STEPS),--max-episode-steps "$(MAX_EPISODE_STEPS)")
+	@$(PY) -m analysis videos $(RUN_ARGS) --results "$$RESULTS" --episodes "$$EPISODES" \
+		$(if $(MAX_EPISODE_STEPS),--max-episode-steps "$$MAX_EPISODE_STEPS")
 
 bench: venv
 	$(PY) -m bench

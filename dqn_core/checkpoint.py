@@ -16,6 +16,7 @@ import json
 import logging
 import os
 import shutil
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -141,7 +142,7 @@ def write_checkpoint(
             _fsync_dir(sub)
         _write_manifest(tmp, manifest)
         if final_dir.exists():  # an unverifiable leftover of an earlier attempt at this step
-            shutil.rmtree(final_dir)
+            quarantine(final_dir)
         os.rename(tmp, final_dir)
         _fsync_dir(parent)
     except BaseException:
@@ -165,8 +166,16 @@ def read_manifest(folder: Path) -> dict[str, Any]:
         raise CheckpointError(f"{folder}: no manifest (never committed)") from e
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise CheckpointError(f"{folder}: unreadable manifest ({e})") from e
-    if manifest.get("format") != FORMAT_VERSION:
-        raise CheckpointError(f"{folder}: manifest format {manifest.get('format')!r} unknown")
+    if not isinstance(manifest, dict) or manifest.get("format") != FORMAT_VERSION:
+        found = manifest.get("format") if isinstance(manifest, dict) else type(manifest).__name__
+        raise CheckpointError(f"{folder}: manifest format {found!r} unknown")
+    files = manifest.get("files")
+    if (
+        not isinstance(files, dict)
+        or not isinstance(manifest.get("step"), int)
+        or not all(isinstance(m, dict) and {"sha256", "bytes"} <= m.keys() for m in files.values())
+    ):
+        raise CheckpointError(f"{folder}: manifest lacks its step or its files' sizes and hashes")
     return manifest
 
 
@@ -175,14 +184,14 @@ def verify(folder: Path, deep: bool = True) -> Checkpoint:
     manifest = read_manifest(folder)
     for rel, meta in manifest["files"].items():
         path = folder / rel
-        if not path.is_file():
-            raise CheckpointError(f"{folder}: {rel} is missing")
-        if path.stat().st_size != meta["bytes"]:
-            raise CheckpointError(
-                f"{folder}: {rel} has {path.stat().st_size} bytes, manifest says {meta['bytes']}"
-            )
-        if deep and _sha256(path) != meta["sha256"]:
-            raise CheckpointError(f"{folder}: {rel} fails its sha256 check")
+        try:  # a file may vanish while we read (a replay pruned by the trainer meanwhile)
+            size = path.stat().st_size
+            if size != meta["bytes"]:
+                raise CheckpointError(f"{folder}: {rel} has {size} bytes, manifest says {meta['bytes']}")
+            if deep and _sha256(path) != meta["sha256"]:
+                raise CheckpointError(f"{folder}: {rel} fails its sha256 check")
+        except (FileNotFoundError, IsADirectoryError, NotADirectoryError):
+            raise CheckpointError(f"{folder}: {rel} is missing") from None
     return Checkpoint(folder, int(manifest["step"]), bool(manifest["has_replay"]), manifest)
 
 
@@ -259,9 +268,10 @@ def load_state(ckpt: Checkpoint) -> dict[str, Any]:
 
 
 def prune_replays(checkpoints_dir: Path, keep_last: int) -> None:
-    """Drop the replay from all but the newest ``keep_last`` checkpoints that hold one. The
-    manifest is rewritten first, so a crash in between leaves extra files, never a manifest
-    that lists missing ones."""
+    """Drop the replay from all but the newest ``keep_last`` checkpoints that hold one *and
+    verify* (sha256): a corrupt checkpoint keeps nothing alive in its place, so the replay a
+    resume needs is pruned only once a newer one has proven whole. The manifest is rewritten
+    first, so a crash in between leaves extra files, never a manifest that lists missing ones."""
     kept = 0
     for folder in committed_dirs(checkpoints_dir):
         try:
@@ -271,12 +281,26 @@ def prune_replays(checkpoints_dir: Path, keep_last: int) -> None:
         if not manifest["has_replay"]:
             continue
         if kept < keep_last:
+            try:
+                verify(folder)
+            except CheckpointError as e:
+                log.warning("a corrupt checkpoint does not count as a kept replay: %s", e)
+                continue
             kept += 1
             continue
         manifest["files"] = {k: v for k, v in manifest["files"].items() if not k.startswith("replay/")}
         manifest["has_replay"] = False
         _write_manifest(folder, manifest)
         shutil.rmtree(folder / "replay", ignore_errors=True)
+
+
+def quarantine(folder: Path) -> Path:
+    """Move a checkpoint folder that fails verification out of the readers' way (``corrupt-*``
+    is never read) instead of deleting it: what it holds may still be worth a look."""
+    dest = folder.with_name(f"corrupt-{folder.name}-{time.strftime('%Y%m%dT%H%M%S')}-{os.getpid()}")
+    os.rename(folder, dest)
+    log.warning("moved unverifiable %s aside to %s", folder.name, dest.name)
+    return dest
 
 
 def clean_temporaries(checkpoints_dir: Path) -> None:

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+import time
 from pathlib import Path
 from typing import Any
 
@@ -24,7 +25,10 @@ def format_duration(seconds: float | None) -> str:
 def atomic_write_text(path: Path, text: str) -> None:
     """Replace ``path`` by rename from a temporary sibling: readers see old or new, never half."""
     tmp = path.with_name(f".tmp-{path.name}-{os.getpid()}")
-    tmp.write_text(text)
+    with open(tmp, "w") as f:
+        f.write(text)
+        f.flush()
+        os.fsync(f.fileno())  # a crash after the rename must not leave an empty file
     os.replace(tmp, path)
 
 
@@ -33,7 +37,11 @@ class MetricsLog:
 
     def __init__(self, jsonl: Path, tensorboard_dir: Path, resume_step: int) -> None:
         jsonl.parent.mkdir(parents=True, exist_ok=True)
-        if jsonl.exists() and resume_step >= 0:
+        if jsonl.exists() and resume_step == 0 and jsonl.stat().st_size:
+            # a restart from nothing (no checkpoint survived): the old history is kept aside
+            aside = jsonl.with_name(f"{jsonl.stem}.before-restart-{time.strftime('%Y%m%dT%H%M%S')}.jsonl")
+            os.replace(jsonl, aside)
+        elif jsonl.exists() and resume_step > 0:
             kept = [ln for ln in jsonl.read_text().splitlines() if _step_of(ln) <= resume_step]
             atomic_write_text(jsonl, "".join(ln + "\n" for ln in kept))
         self._file = open(jsonl, "a", buffering=1)  # noqa: SIM115  (closed in close())

@@ -2,8 +2,21 @@
 
 from __future__ import annotations
 
+import fcntl
+import json
+import os
+import socket
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
+
+_HELD: set[Path] = set()  # run folders whose lock this process holds (the lock is re-entrant)
+
+
+class RunBusy(Exception):
+    """Another attempt holds the run folder: two writers would destroy each other's checkpoints."""
 
 
 @dataclass(frozen=True)
@@ -48,6 +61,46 @@ class RunFolder:
     def ledger(self) -> Path:
         """The attempt ledger, one JSON object a line (written by the job layer)."""
         return self.root / "attempts.jsonl"
+
+    @property
+    def lock_path(self) -> Path:
+        return self.root / ".lock"
+
+    @contextmanager
+    def exclusive(self, wait_s: float = 0.0) -> Iterator[None]:
+        """Hold the run folder's exclusive lock (``flock``; the kernel drops it when the holder
+        dies, even by SIGKILL) for the whole attempt. Waits up to ``wait_s`` for a holder to
+        finish, then raises :class:`RunBusy` naming it, having touched nothing in the run."""
+        key = self.lock_path.resolve()
+        if key in _HELD:
+            yield
+            return
+        self.root.mkdir(parents=True, exist_ok=True)
+        fd = os.open(self.lock_path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            deadline = time.monotonic() + wait_s
+            while True:
+                try:
+                    fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                    break
+                except BlockingIOError:
+                    if time.monotonic() >= deadline:
+                        holder = os.pread(fd, 512, 0).decode("utf-8", "replace").strip() or "unknown"
+                        raise RunBusy(
+                            f"{self.root} is in use by another attempt ({holder}); "
+                            "wait for it to end or cancel it (make cancel)"
+                        ) from None
+                    time.sleep(0.5)
+            os.ftruncate(fd, 0)
+            holder = json.dumps({"host": socket.gethostname(), "pid": os.getpid(), "since": time.time()})
+            os.pwrite(fd, holder.encode(), 0)
+            _HELD.add(key)
+            try:
+                yield
+            finally:
+                _HELD.discard(key)
+        finally:
+            os.close(fd)  # releases the lock
 
     @property
     def progress(self) -> Path:

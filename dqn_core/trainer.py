@@ -55,6 +55,9 @@ class Counters:
     game_return: float = 0.0
     game_steps: int = 0
     game_start: bool = True
+    # after a resume from weights alone (the replay lost): no updates before this step, while
+    # acting refills the replay (0: the schedule's learning_starts alone decides)
+    updates_resume_step: int = 0
 
 
 @dataclass
@@ -192,7 +195,18 @@ def train(
 ) -> TrainOutcome:
     """Train ``spec`` in ``run`` until ``schedule.total_steps`` or until ``should_stop(step)``
     turns true after a step (then a full checkpoint is written first). Resumes from the newest
-    verified checkpoint that holds a replay."""
+    verified checkpoint that holds a replay. Holds the run folder's lock throughout (raises
+    :class:`RunBusy` if another attempt has it)."""
+    with run.exclusive():
+        return _train(spec, run, should_stop, progress_bar)
+
+
+def _train(
+    spec: ExperimentSpec,
+    run: RunFolder,
+    should_stop: Callable[[int], bool],
+    progress_bar: bool | None,
+) -> TrainOutcome:
     configure_torch(spec)
     device = pick_device(spec.agent.device)
     sch, ck = spec.schedule, spec.checkpoint
@@ -204,12 +218,29 @@ def train(
     pieces = build(spec, device)
     env, agent, replay, rng = pieces.env, pieces.agent, pieces.replay, pieces.rng
     latest = ckpt_io.latest_verified(run.checkpoints, need_replay=True)
+    if latest is None:  # every replay lost or corrupt: the newest whole weights beat step 0
+        latest = ckpt_io.latest_verified(run.checkpoints, need_replay=False)
     if latest is not None and latest.step >= sch.total_steps:
         log.info("run already finished: %s holds step %d of %d", latest.path, latest.step, sch.total_steps)
         return TrainOutcome("already_finished", latest.step)
-    if latest is not None:
+    if latest is not None and latest.has_replay:
         c, obs = restore(latest, pieces)
         log.info("resumed from %s at step %d", latest.path.name, c.step)
+    elif latest is not None:
+        c, _ = restore(latest, pieces, with_replay=False)
+        # the replay is empty: a new game starts it, and acting with the restored network at
+        # the scheduled epsilon refills it before any update
+        obs = env.reset()
+        c.game_start, c.life_return, c.game_return, c.game_steps = True, 0.0, 0.0, 0
+        refill = max(sch.learning_starts, spec.replay.batch_size)
+        c.updates_resume_step = c.step + refill
+        log.warning(
+            "no checkpoint with a whole replay: resumed from the weights of %s at step %d; "
+            "acting %d steps to refill the replay before updates resume",
+            latest.path.name,
+            c.step,
+            refill,
+        )
     else:
         c, obs = Counters(), env.reset()
         log.info("starting %s seed %d on %s (%s)", spec.name, spec.seed, device, agent.precision)
@@ -269,7 +300,10 @@ def train(
                 obs = result.obs
 
             # learn
-            if c.step >= sch.learning_starts and c.step % sch.train_every == 0:
+            if (
+                c.step >= max(sch.learning_starts, c.updates_resume_step)
+                and c.step % sch.train_every == 0
+            ):
                 stats = agent.update(replay.sample(spec.replay.batch_size, rng))
                 c.updates += 1
                 loss_sum += stats.loss
@@ -363,8 +397,11 @@ def save(run: RunFolder, c: Counters, obs: np.ndarray, pieces: Pieces, keep_repl
     log.info("checkpoint step %d written in %.2f s", c.step, time.monotonic() - t)
 
 
-def restore(ckpt: ckpt_io.Checkpoint, pieces: Pieces) -> tuple[Counters, np.ndarray]:
-    """Put every piece back as it was at ``ckpt``; returns the counters and current obs."""
+def restore(
+    ckpt: ckpt_io.Checkpoint, pieces: Pieces, with_replay: bool = True
+) -> tuple[Counters, np.ndarray]:
+    """Put every piece back as it was at ``ckpt`` (the replay too, unless ``with_replay`` is
+    false); returns the counters and current obs."""
     agent = pieces.agent
     dev = agent.device
     agent.online.load_state_dict(ckpt_io.load_torch(ckpt, "model", dev))
@@ -374,10 +411,11 @@ def restore(ckpt: ckpt_io.Checkpoint, pieces: Pieces) -> tuple[Counters, np.ndar
     torch.set_rng_state(torch_rng["cpu"])
     if "cuda" in torch_rng and torch.cuda.is_available():
         torch.cuda.set_rng_state_all(torch_rng["cuda"])
-    replay_state = pieces.replay.state_dict()  # its own arrays: filled in place, never twice
-    for name, dst in replay_state.items():
-        ckpt_io.load_array(ckpt, f"replay/{name}", out=dst)
-    pieces.replay.load_state_dict(replay_state)
+    if with_replay:
+        replay_state = pieces.replay.state_dict()  # its own arrays: filled in place, never twice
+        for name, dst in replay_state.items():
+            ckpt_io.load_array(ckpt, f"replay/{name}", out=dst)
+        pieces.replay.load_state_dict(replay_state)
     state = ckpt_io.load_state(ckpt)
     pieces.rng.bit_generator.state = state["rng"]
     pieces.env.set_state(state["env"])

@@ -6,6 +6,7 @@ the field and what is allowed; nothing has been written or submitted yet when it
 
 from __future__ import annotations
 
+import re
 import shlex
 import tomllib
 from pathlib import Path
@@ -13,7 +14,7 @@ from typing import Any
 
 from pydantic import BaseModel, ValidationError
 
-from jobs.spec import ExperimentSpec
+from jobs.spec import NAME_MAX_CHARS, NAME_PATTERN, ExperimentSpec
 
 EXPERIMENTS_DIR = Path(__file__).parent / "experiments"
 
@@ -35,8 +36,14 @@ def parse_overrides(text: str | list[str] | None) -> list[str]:
 
 def load_experiment(name: str, seed: int | None = None, overrides: list[str] | None = None) -> ExperimentSpec:
     """The validated spec of experiment ``name`` with ``overrides`` applied, then ``seed``."""
+    if not isinstance(name, str) or len(name) > NAME_MAX_CHARS or not re.fullmatch(NAME_PATTERN, name):
+        shown = name if isinstance(name, str) and len(name) <= 80 else f"{str(name)[:80]}..."
+        raise SpecError(
+            f"EXP={shown!r}: an experiment name is lower-case letters, digits, '.', '_' and '-' "
+            f"(at most {NAME_MAX_CHARS}), never a path; known experiments: {', '.join(known_experiments())}"
+        )
     path = EXPERIMENTS_DIR / f"{name}.toml"
-    if not name or not path.is_file():
+    if not path.is_file():
         raise SpecError(f"unknown experiment {name!r}; known experiments: {', '.join(known_experiments())}")
     try:
         data: dict[str, Any] = tomllib.loads(path.read_text())

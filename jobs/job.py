@@ -17,12 +17,14 @@ from typing import Any
 import submitit
 
 from dqn_core import checkpoint as ckpt_io
-from dqn_core.run_folder import RunFolder
+from dqn_core.run_folder import RunBusy, RunFolder
 from dqn_core.trainer import train
 from jobs import ledger
 from jobs.spec import ExperimentSpec
 
 log = logging.getLogger("jobs.job")
+
+LOCK_WAIT_S = 120.0  # how long a new attempt waits for one still writing its last checkpoint
 
 
 class InjectedFault(RuntimeError):
@@ -40,8 +42,18 @@ class TrainingJob:
 
     def __call__(self) -> str:
         _setup_logging()
+        run = RunFolder.of(self.runs_root, self.spec.name, self.spec.seed)
+        try:
+            # one attempt per run folder; a requeued attempt may find its predecessor still
+            # writing its last checkpoint, so it waits a little before giving up
+            with run.exclusive(wait_s=LOCK_WAIT_S):
+                return self._attempt(run)
+        except RunBusy as e:
+            log.error("not started, nothing touched: %s", e)
+            return "busy"
+
+    def _attempt(self, run: RunFolder) -> str:
         spec = self.spec
-        run = RunFolder.of(self.runs_root, spec.name, spec.seed)
         env = submitit.JobEnvironment()
         job_id = env.job_id if env.activated() else "debug"
         attempt = ledger.start_attempt(run.ledger, job_id)
@@ -63,7 +75,7 @@ class TrainingJob:
             step = _newest_step(run)
             error = f"{type(e).__name__}: {e}"
             ledger.end_attempt(run.ledger, attempt, "crash", step, error)
-            crashes = ledger.summarize(ledger.read(run.ledger)).crashes
+            crashes = ledger.summarize(ledger.read(run.ledger)).crashes_since_submit
             log.error("attempt %d crashed at checkpoint step %s:\n%s", attempt, step, traceback.format_exc())
             if crashes <= spec.resources.max_failures and env.activated():
                 log.info("crash %d of %d allowed: requeueing", crashes, spec.resources.max_failures)
@@ -73,7 +85,8 @@ class TrainingJob:
                 run.ledger, attempt, "failed", step, f"gave up after {crashes} crashes; last: {error}"
             )
             raise RunFailed(
-                f"{spec.name} seed {spec.seed} failed after {crashes} crashes; last: {error}"
+                f"{spec.name} seed {spec.seed} failed after {crashes} crashes since it was submitted; "
+                f"last: {error}"
             ) from e
         if outcome.status == "stopped":
             elapsed_s = time.monotonic() - started_s

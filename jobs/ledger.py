@@ -7,20 +7,29 @@ an out-of-memory kill); the next attempt's start line shows it was resumed.
 from __future__ import annotations
 
 import json
+import logging
 import os
 import socket
+import subprocess
 import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
+
+log = logging.getLogger(__name__)
 
 CAUSES = ("finished", "already_finished", "preempted", "timeout", "crash", "failed")
 
 
 def _append(path: Path, record: dict[str, Any]) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path, "a") as f:
-        f.write(json.dumps(record) + "\n")
+    with open(path, "a+b") as f:
+        f.seek(0, os.SEEK_END)
+        torn = False
+        if f.tell():
+            f.seek(-1, os.SEEK_END)
+            torn = f.read(1) != b"\n"  # a kill mid-append: end that line, never glue onto it
+        f.write((b"\n" if torn else b"") + (json.dumps(record) + "\n").encode())
         f.flush()
         os.fsync(f.fileno())
 
@@ -29,11 +38,15 @@ def read(path: Path) -> list[dict[str, Any]]:
     if not path.exists():
         return []
     records = []
-    for line in path.read_text().splitlines():
+    for n, line in enumerate(path.read_text(errors="replace").splitlines(), 1):
         try:
-            records.append(json.loads(line))
+            record = json.loads(line)
         except json.JSONDecodeError:
-            continue  # a line torn by a kill
+            record = None
+        if isinstance(record, dict):
+            records.append(record)
+        elif line.strip():
+            log.warning("%s line %d is torn or not a record; skipped", path, n)
     return records
 
 
@@ -43,6 +56,7 @@ class Summary:
     by_cause: dict[str, int]
     lost: int  # started, never ended
     last: dict[str, Any] | None
+    crashes_since_submit: int  # what ``resources.max_failures`` caps: each submission starts anew
 
     @property
     def crashes(self) -> int:
@@ -52,16 +66,45 @@ class Summary:
 def summarize(records: list[dict[str, Any]]) -> Summary:
     starts = [r for r in records if r.get("event") == "start"]
     end_records = [r for r in records if r.get("event") == "end"]
-    ends = {r["attempt"] for r in end_records}
+    ends = {r.get("attempt") for r in end_records}
     by_cause: dict[str, int] = {}
-    for r in end_records:
-        by_cause[r["cause"]] = by_cause.get(r["cause"], 0) + 1
-    lost = sum(1 for s in starts[:-1] if s["attempt"] not in ends)
-    return Summary(len(starts), by_cause, lost, records[-1] if records else None)
+    crashes_since_submit = 0
+    for r in records:
+        if r.get("event") == "submit":
+            crashes_since_submit = 0
+        elif r.get("event") == "end":
+            cause = str(r.get("cause"))
+            by_cause[cause] = by_cause.get(cause, 0) + 1
+            crashes_since_submit += cause == "crash"
+    lost = sum(1 for s in starts[:-1] if s.get("attempt") not in ends)
+    return Summary(len(starts), by_cause, lost, records[-1] if records else None, crashes_since_submit)
+
+
+def code_version() -> str:
+    """The project's git commit (``-dirty`` with uncommitted changes), so each attempt of a
+    run that outlives many code changes says which code it ran; "unknown" outside a checkout."""
+    root = Path(__file__).resolve().parents[1]
+    try:
+        out = subprocess.run(
+            ["git", "-C", str(root), "describe", "--always", "--dirty", "--abbrev=12"],
+            capture_output=True,
+            text=True,
+            timeout=10,
+        )
+    except (OSError, subprocess.TimeoutExpired):
+        return "unknown"
+    return out.stdout.strip() if out.returncode == 0 and out.stdout.strip() else "unknown"
+
+
+def record_submit(path: Path, job_id: str, cluster: str) -> None:
+    """A submission: crash retries are counted from here on."""
+    _append(path, {"event": "submit", "job_id": job_id, "cluster": cluster, "time": time.time()})
 
 
 def start_attempt(path: Path, job_id: str) -> int:
-    attempt = summarize(read(path)).attempts + 1
+    """Append an attempt's start (call it holding the run folder's lock: numbering reads first)."""
+    records = read(path)
+    attempt = max((int(r.get("attempt") or 0) for r in records), default=0) + 1
     _append(
         path,
         {
@@ -70,6 +113,7 @@ def start_attempt(path: Path, job_id: str) -> int:
             "job_id": job_id,
             "node": socket.gethostname(),
             "pid": os.getpid(),
+            "code": code_version(),
             "time": time.time(),
         },
     )

@@ -7,13 +7,53 @@ spec is written to ``spec.json`` in the run folder before anything else happens.
 from __future__ import annotations
 
 import json
-from typing import Literal
+import re
+from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+# An experiment name is a name, never a path: it names a file in jobs/experiments/ and a folder
+# under RUNS and RESULTS, and reaches job names and sbatch lines.
+NAME_PATTERN = r"^[a-z0-9][a-z0-9._-]*$"
+NAME_MAX_CHARS = 64
+# What the project itself sets in every sbatch script: extra_sbatch may not replace it.
+RESERVED_SBATCH = frozenset(
+    {
+        "signal",
+        "requeue",
+        "time",
+        "job-name",
+        "output",
+        "error",
+        "open-mode",
+        "wckey",
+        "array",
+        "partition",
+        "account",
+        "qos",
+        "cpus-per-task",
+        "mem",
+        "gpus-per-node",
+        "nodes",
+        "ntasks-per-node",
+    }
+)
+SEED_MAX = 2**31 - 1  # the Parquet seed column is int32
 
 
 class _Frozen(BaseModel):
-    model_config = ConfigDict(frozen=True, extra="forbid")
+    # strict ints and floats: `replay.capacity=true` is an error, not 1; no inf or nan anywhere
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
+
+    @field_validator("*", mode="before")
+    @classmethod
+    def _no_bool_for_number(cls, value: object, info: object) -> object:
+        field = cls.model_fields[info.field_name]  # type: ignore[attr-defined]
+        if isinstance(value, bool) and field.annotation in (int, float, int | None, float | None):
+            raise ValueError("expected a number, got a boolean")
+        if isinstance(value, str) and any(ord(ch) < 32 or ord(ch) == 127 for ch in value):
+            raise ValueError("control characters (newlines, tabs, ...) are not allowed")
+        return value
 
 
 class EnvSpec(_Frozen):
@@ -45,8 +85,8 @@ class AgentSpec(_Frozen):
     epsilon_decay_steps: int = Field(
         1_000_000, ge=0, description="Agent steps of linear decay after the random phase."
     )
-    mlp_hidden_sizes: tuple[int, ...] = Field(
-        (256, 256, 128), description="Hidden widths of the MLP (RAM and CartPole agents)."
+    mlp_hidden_sizes: tuple[Annotated[int, Field(ge=1, le=65_536)], ...] = Field(
+        (256, 256, 128), min_length=1, description="Hidden widths of the MLP (RAM and CartPole agents)."
     )
     device: Literal["auto", "cpu", "cuda"] = Field("auto", description="auto: CUDA when present.")
     deterministic: bool = Field(
@@ -100,13 +140,26 @@ class ResourcesSpec(_Frozen):
     account: str | None = Field(None, description="SLURM account to charge (None: the default).")
     qos: str | None = Field(None, description="SLURM quality of service (None: the default).")
     extra_sbatch: dict[str, str] = Field(
-        default_factory=dict, description="Extra sbatch options, name -> value (without --)."
+        default_factory=dict,
+        description="Extra sbatch options, name -> value (without --); not those the project sets.",
     )
     warning_lead_s: int = Field(
         120, ge=10, description="Seconds before the time limit at which the warning signal comes."
     )
     max_failures: int = Field(3, ge=0, description="Crash resumes allowed before the run fails.")
     max_timeouts: int = Field(100, ge=0, description="Timeout requeues allowed.")
+
+    @field_validator("extra_sbatch")
+    @classmethod
+    def _own_options_stay(cls, value: dict[str, str]) -> dict[str, str]:
+        for key, v in value.items():
+            if not re.fullmatch(r"[a-z][a-z0-9-]*", key):
+                raise ValueError(f"option {key!r}: expected an sbatch long option name like 'constraint'")
+            if key in RESERVED_SBATCH:
+                raise ValueError(f"option {key!r} is set by the project (or by another resources.* field)")
+            if any(ord(ch) < 32 or ord(ch) == 127 for ch in v):
+                raise ValueError(f"option {key!r}: control characters are not allowed in its value")
+        return value
 
 
 class FaultSpec(_Frozen):
@@ -121,8 +174,15 @@ class FaultSpec(_Frozen):
 
 
 class ExperimentSpec(_Frozen):
-    name: str = Field(description="Experiment name (the file name in jobs/experiments/).")
-    seed: int = Field(0, ge=0, description="Seeds the env, exploration, sampling and weights.")
+    name: str = Field(
+        pattern=NAME_PATTERN,
+        max_length=NAME_MAX_CHARS,
+        description="Experiment name (the file name in jobs/experiments/): lower-case letters, digits, "
+        "'.', '_' and '-', starting with a letter or digit.",
+    )
+    seed: int = Field(
+        0, ge=0, le=SEED_MAX, description="Seeds the env, exploration, sampling and weights (< 2^31)."
+    )
     env: EnvSpec = Field(default_factory=EnvSpec)
     agent: AgentSpec = Field(default_factory=AgentSpec)
     replay: ReplaySpec = Field(default_factory=ReplaySpec)

@@ -20,11 +20,13 @@ from dqn_core import checkpoint as ckpt_io
 from dqn_core.metrics import atomic_write_text
 from dqn_core.run_folder import RunFolder
 from dqn_core.schedules import checkpoint_steps
+from jobs import ledger
 from jobs.catalogue import SpecError
 from jobs.job import TrainingJob
 from jobs.spec import ExperimentSpec
 
 CLUSTERS = ("auto", "local", "slurm", "debug")
+RESUBMIT_MAY_CHANGE = ("resources", "fault")  # spec sections a resubmit may change
 
 
 @dataclass(frozen=True)
@@ -51,10 +53,19 @@ def check_run_folder(spec: ExperimentSpec, runs_root: Path) -> tuple[RunFolder, 
     run = RunFolder.of(runs_root, spec.name, spec.seed)
     if run.spec_path.exists():
         # read through today's model: a field added since, at its default, is no difference
-        stored = ExperimentSpec.model_validate(json.loads(run.spec_path.read_text()))
-        existing = stored.model_dump(mode="json")
-        if existing != spec.model_dump(mode="json"):
-            changed = sorted(_diff(existing, spec.model_dump(mode="json")))
+        try:
+            stored = ExperimentSpec.model_validate(json.loads(run.spec_path.read_text()))
+        except (ValueError, UnicodeDecodeError) as e:  # torn, empty or hand-edited
+            raise SpecError(
+                f"{run.spec_path} is unreadable ({' '.join(str(e).split())[:200]}); restore it, or move "
+                "the run folder aside to start afresh"
+            ) from None
+        # read through today's model: a field added since, at its default, is no difference;
+        # where and how it runs (resources.*, fault.*) may change on a resubmit, the science not
+        existing = stored.model_dump(mode="json", exclude=set(RESUBMIT_MAY_CHANGE))
+        wanted = spec.model_dump(mode="json", exclude=set(RESUBMIT_MAY_CHANGE))
+        if existing != wanted:
+            changed = sorted(_diff(existing, wanted))
             raise SpecError(
                 f"{run.root} already holds a run of a different spec (differs in: {', '.join(changed)}); "
                 "resume it with the same spec, or choose another RUNS or SEED"
@@ -187,8 +198,8 @@ def submit(specs: list[ExperimentSpec], runs_root: Path, cluster: str) -> list[S
         created.add(_topmost_missing(logs))
     for spec, run in zip(specs, runs, strict=True):
         run.root.mkdir(parents=True, exist_ok=True)
-        if not run.spec_path.exists():
-            atomic_write_text(run.spec_path, spec.to_json())
+        if not run.spec_path.exists() or run.spec_path.read_text() != spec.to_json():
+            atomic_write_text(run.spec_path, spec.to_json())  # new, or new resources.*/fault.*
     jobs_: list[Any] = []
     detach = _detached_stdio(logs / "controller.log") if cluster == "local" else contextlib.nullcontext()
     try:
@@ -209,6 +220,7 @@ def submit(specs: list[ExperimentSpec], runs_root: Path, cluster: str) -> list[S
         ) from None
     out = []
     for spec, run, job in zip(specs, runs, jobs_, strict=True):
+        ledger.record_submit(run.ledger, str(job.job_id), cluster)
         atomic_write_text(
             run.root / "job.json",
             json.dumps({"cluster": cluster, "job_id": str(job.job_id), "logs": str(job.paths.stdout)}) + "\n",

@@ -1,0 +1,173 @@
+"""The learning check: train the ``cartpole`` experiment over several seeds, score every
+checkpoint with greedy games, and judge the seeds together.
+
+One seed's best checkpoint sits near any bar one might set (188 on one CPU, 208 on another, for
+the same code): a verdict from it depends on the machine's kernels. Several seeds judged by
+their median keep the verdict while single runs move. The learning test calls :func:`study`;
+``python -m bench.learning`` prints the distributions, and ``--mutant`` breaks the agent on
+purpose to show that the check fails for a broken learner.
+
+    python -m bench.learning --seeds 0-4 --precision fp32,bf16 [--mutant flipped-sign]
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import tempfile
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.nn import functional as F
+
+from dqn_core import agent as agent_mod
+from dqn_core import checkpoint as ck
+from dqn_core import trainer
+from dqn_core.envs import CartPoleEnv
+from dqn_core.run_folder import RunFolder
+from jobs.catalogue import load_experiment
+
+SOLVED_RETURN = 195.0  # CartPole-v1's classic "solved" mean return
+EVAL_GAMES = 20
+EVAL_SEED = 10_000  # the greedy games' seeds: apart from every training seed
+MUTANTS = ("none", "no-target-sync", "no-terminal-mask", "flipped-sign")
+
+
+@dataclass(frozen=True)
+class SeedScore:
+    seed: int
+    precision: str
+    by_step: dict[int, float]  # checkpoint step -> mean greedy return over EVAL_GAMES
+    wall_s: float
+
+    @property
+    def best(self) -> float:
+        return max(self.by_step.values())
+
+    @property
+    def final(self) -> float:
+        return self.by_step[max(self.by_step)]
+
+
+def greedy_returns(net: torch.nn.Module, games: int, seed: int) -> list[float]:
+    """Whole CartPole games (500 steps at most) with the network's greedy action."""
+    env = CartPoleEnv(seed=seed)
+    returns = []
+    for g in range(games):
+        obs, total, done = env.reset(seed=seed + g), 0.0, False
+        while not done:
+            with torch.no_grad():
+                action = int(net(torch.as_tensor(obs[None])).argmax())
+            r = env.step(action)
+            total += r.reward
+            obs, done = r.obs, r.game_over or r.truncated
+        returns.append(total)
+    return returns
+
+
+def train_and_score(seed: int, precision: str, root: Path, overrides: tuple[str, ...] = ()) -> SeedScore:
+    """Train the cartpole experiment for ``seed`` in ``root`` and score each checkpoint."""
+    spec = load_experiment("cartpole", seed=seed, overrides=[f"agent.precision={precision}", *overrides])
+    run = RunFolder.of(root, spec.name, spec.seed)
+    t = time.monotonic()
+    outcome = trainer.train(spec, run, progress_bar=False)
+    wall_s = time.monotonic() - t
+    if outcome.status != "finished":
+        raise RuntimeError(f"cartpole seed {seed} did not finish: {outcome}")
+    by_step = {}
+    for d in sorted(ck.committed_dirs(run.checkpoints), key=lambda p: p.name):
+        c = ck.verify(d)
+        net = trainer.build_network(spec, 2, (4,))
+        net.load_state_dict(ck.load_torch(c, "model"))
+        by_step[c.step] = float(np.mean(greedy_returns(net, EVAL_GAMES, EVAL_SEED)))
+    return SeedScore(seed, precision, by_step, wall_s)
+
+
+def study(
+    seeds: list[int], precision: str, root: Path, overrides: tuple[str, ...] = ()
+) -> list[SeedScore]:
+    return [train_and_score(s, precision, root / f"{precision}-{s}", overrides) for s in seeds]
+
+
+def median_best(scores: list[SeedScore]) -> float:
+    return statistics.median(s.best for s in scores)
+
+
+@contextmanager
+def mutant(name: str) -> Iterator[None]:
+    """Break the agent one way for the duration (to show the learning check catches it)."""
+    if name == "none":
+        yield
+        return
+    saved_update, saved_sync = agent_mod.DQNAgent.update, agent_mod.DQNAgent.sync_target
+    if name == "no-target-sync":
+        agent_mod.DQNAgent.sync_target = lambda self: None
+    elif name in ("no-terminal-mask", "flipped-sign"):
+
+        def update(self: agent_mod.DQNAgent, batch):  # the real update with one line changed
+            obs, next_obs, actions, rewards, terminated = (
+                self._to_device(a)
+                for a in (batch.obs, batch.next_obs, batch.actions, batch.rewards, batch.terminated)
+            )
+            not_done = torch.ones_like(rewards) if name == "no-terminal-mask" else 1.0 - terminated.float()
+            with self._autocast():
+                with torch.no_grad():
+                    next_q = self.target(next_obs).float().max(dim=1).values
+                q_all = self.online(obs).float()
+            target = rewards + self.gamma * not_done * next_q
+            q = q_all.gather(1, actions[:, None]).squeeze(1)
+            loss = F.smooth_l1_loss(q, target)
+            if name == "flipped-sign":
+                loss = -loss  # gradient ascent on the TD error
+            self.optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(self.online.parameters(), self.max_grad_norm)
+            self.optimizer.step()
+            return agent_mod.UpdateStats(loss=loss.detach(), mean_q=q.detach().mean())
+
+        agent_mod.DQNAgent.update = update
+    else:
+        raise ValueError(f"mutant {name!r}: expected one of {', '.join(MUTANTS)}")
+    try:
+        yield
+    finally:
+        agent_mod.DQNAgent.update, agent_mod.DQNAgent.sync_target = saved_update, saved_sync
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--seeds", default="0-2", help="e.g. 0-4 or 0,3,7")
+    p.add_argument("--precision", default="fp32,bf16", help="fp32, bf16 or both (comma-separated)")
+    p.add_argument("--mutant", default="none", choices=MUTANTS)
+    p.add_argument("--overrides", default="", help="dotted overrides of the cartpole spec, for tuning")
+    a = p.parse_args()
+    from jobs.__main__ import parse_seeds
+
+    seeds = parse_seeds(a.seeds)
+    flags = trainer.cpu_flags() & {"amx_bf16", "avx512_bf16", "avx2"}
+    print(f"CPU: {trainer.cpu_info('model name')} ({', '.join(sorted(flags)) or 'no listed flags'})")
+    # bf16 forced on, as in the learning test, so it is measured even on CPUs without bf16 units
+    trainer.bf16_native = lambda device: True
+    with tempfile.TemporaryDirectory() as tmp, mutant(a.mutant):
+        for precision in a.precision.split(","):
+            scores = study(seeds, precision, Path(tmp), tuple(a.overrides.split()))
+            for s in scores:
+                steps = " ".join(f"{v:.0f}" for _, v in sorted(s.by_step.items()))
+                print(
+                    f"{a.mutant} {precision} seed {s.seed}: best {s.best:.1f} final {s.final:.1f} "
+                    f"({s.wall_s:.0f} s) by checkpoint: {steps}"
+                )
+            print(
+                f"{a.mutant} {precision}: median best {median_best(scores):.1f}, "
+                f"bests {sorted(round(s.best, 1) for s in scores)}, "
+                f"finals {sorted(round(s.final, 1) for s in scores)}"
+            )
+
+
+if __name__ == "__main__":
+    main()
