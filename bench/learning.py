@@ -88,9 +88,7 @@ def train_and_score(seed: int, precision: str, root: Path, overrides: tuple[str,
     return SeedScore(seed, precision, by_step, wall_s)
 
 
-def study(
-    seeds: list[int], precision: str, root: Path, overrides: tuple[str, ...] = ()
-) -> list[SeedScore]:
+def study(seeds: list[int], precision: str, root: Path, overrides: tuple[str, ...] = ()) -> list[SeedScore]:
     return [train_and_score(s, precision, root / f"{precision}-{s}", overrides) for s in seeds]
 
 

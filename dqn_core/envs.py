@@ -274,6 +274,4 @@ def make_env(
     """Build the environment an ``env.observation`` names."""
     if observation == "cartpole":
         return CartPoleEnv(seed, max_episode_steps)
-    return BreakoutEnv(
-        observation, seed, noop_max, frame_skip, frame_stack, max_episode_steps, stack_padding
-    )
+    return BreakoutEnv(observation, seed, noop_max, frame_skip, frame_stack, max_episode_steps, stack_padding)

@@ -63,6 +63,11 @@ class RunFolder:
         return self.root / "attempts.jsonl"
 
     @property
+    def job_path(self) -> Path:
+        """The newest submission's cluster, job id and log (written by the job layer)."""
+        return self.root / "job.json"
+
+    @property
     def lock_path(self) -> Path:
         return self.root / ".lock"
 

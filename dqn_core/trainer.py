@@ -300,10 +300,7 @@ def _train(
                 obs = result.obs
 
             # learn
-            if (
-                c.step >= max(sch.learning_starts, c.updates_resume_step)
-                and c.step % sch.train_every == 0
-            ):
+            if c.step >= max(sch.learning_starts, c.updates_resume_step) and c.step % sch.train_every == 0:
                 stats = agent.update(replay.sample(spec.replay.batch_size, rng))
                 c.updates += 1
                 loss_sum += stats.loss

@@ -28,9 +28,27 @@ def parse_seeds(text: str) -> list[int]:
             seeds.extend(range(int(lo), int(hi) + 1) if sep else [int(lo)])
     except ValueError:
         raise SpecError(f"SEEDS={text!r}: expected a range like 0-4 or a list like 0,2,5") from None
-    if not seeds or any(s < 0 for s in seeds) or len(set(seeds)) != len(seeds):
+    from jobs.spec import SEED_MAX
+
+    if not seeds or any(not 0 <= s <= SEED_MAX for s in seeds) or len(set(seeds)) != len(seeds):
         raise SpecError(f"SEEDS={text!r}: expected distinct non-negative seeds, e.g. 0-4 or 0,2,5")
     return seeds
+
+
+def parse_seed(text: str) -> int:
+    """``SEED``: plain ASCII digits, below 2^31 (``"²".isdigit()`` is true in Python)."""
+    from jobs.spec import SEED_MAX
+
+    if not (text.isascii() and text.isdigit()) or int(text) > SEED_MAX:
+        raise SpecError(f"SEED={text!r}: expected an integer from 0 to {SEED_MAX}")
+    return int(text)
+
+
+def runs_root_of(text: str) -> Path:
+    root = Path(text)
+    if root.exists() and not root.is_dir():
+        raise SpecError(f"RUNS={text!r} is a file, not a folder")
+    return root
 
 
 def cmd_submit(args: argparse.Namespace) -> int:
@@ -43,12 +61,10 @@ def cmd_submit(args: argparse.Namespace) -> int:
         seeds = list(parse_seeds(args.seeds))
     elif args.seed in (None, ""):
         seeds = [None]  # the spec's own seed
-    elif str(args.seed).isdigit():
-        seeds = [int(args.seed)]
     else:
-        raise SpecError(f"SEED={args.seed!r}: expected a non-negative integer")
+        seeds = [parse_seed(str(args.seed))]
+    runs_root = runs_root_of(args.runs)
     specs = [load_experiment(args.exp, seed, overrides) for seed in seeds]
-    runs_root = Path(args.runs)
     for spec in specs:
         sub.check_cluster_fit(spec, cluster, runs_root)
     pending = []
@@ -113,7 +129,7 @@ def _wait(submitted: list) -> int:
 def cmd_status(args: argparse.Namespace) -> int:
     from jobs.status import all_runs, format_table, run_status
 
-    runs = all_runs(Path(args.runs))
+    runs = all_runs(runs_root_of(args.runs))
     statuses = [s for s in (run_status(r) for r in runs) if s is not None]
     if not statuses:
         print(f"no runs under {args.runs}")
@@ -130,9 +146,8 @@ def _selected_runs(args: argparse.Namespace) -> list:
         raise SpecError("EXP is required, e.g. make logs EXP=image-50k-buffer SEED=0")
     runs = [r for r in all_runs(Path(args.runs)) if r.root.parent.name == args.exp]
     if args.seed not in (None, ""):
-        if not str(args.seed).isdigit():
-            raise SpecError(f"SEED={args.seed!r}: expected a non-negative integer")
-        runs = [r for r in runs if r.root == RunFolder.of(args.runs, args.exp, int(args.seed)).root]
+        seed = parse_seed(str(args.seed))
+        runs = [r for r in runs if r.root == RunFolder.of(args.runs, args.exp, seed).root]
     if not runs:
         raise SpecError(
             f"no run of {args.exp}{' seed ' + str(args.seed) if args.seed else ''} under {args.runs}"
@@ -168,8 +183,8 @@ def cmd_cancel(args: argparse.Namespace) -> int:
             continue
         if info["cluster"] == "slurm":
             subprocess.run(["scancel", str(info["job_id"])], check=False)
-        else:
-            os.kill(int(info["job_id"]), _signal.SIGINT)
+        else:  # live_state checked the PID's start time: it is still our job's process
+            os.kill(int(info.get("pid", info["job_id"])), _signal.SIGINT)
         print(f"{run.root}: cancelled job {info['job_id']}")
     return 0
 

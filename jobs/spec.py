@@ -221,6 +221,14 @@ class ExperimentSpec(_Frozen):
                 f"resources.warning_lead_s ({res.warning_lead_s} s): the warning would come "
                 "before the job started"
             )
-        if self.env.observation == "image" and r.capacity <= self.env.frame_stack:
-            raise ValueError(f"replay.capacity must exceed env.frame_stack ({self.env.frame_stack})")
+        stack = self.env.frame_stack if self.env.observation == "image" else 1
+        if r.capacity < stack + 2:  # below this no slot may ever start a transition
+            raise ValueError(f"replay.capacity ({r.capacity}) must be at least {stack + 2}")
+        frame_bytes = {"image": 84 * 84, "ram": 128, "cartpole": 16}[self.env.observation] + 8
+        replay_gib = r.capacity * frame_bytes / 2**30
+        if replay_gib > 0.9 * res.mem_gb:
+            raise ValueError(
+                f"replay.capacity ({r.capacity}) needs {replay_gib:.1f} GiB, more than resources.mem_gb "
+                f"({res.mem_gb} GiB) leaves room for: raise resources.mem_gb or lower replay.capacity"
+            )
         return self

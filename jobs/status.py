@@ -6,7 +6,7 @@ No accounting database is needed: ``sacct`` is missing on many small clusters.
 from __future__ import annotations
 
 import json
-import os
+import logging
 import subprocess
 import time
 from dataclasses import dataclass
@@ -17,6 +17,8 @@ from dqn_core import checkpoint as ckpt_io
 from dqn_core.metrics import format_duration
 from dqn_core.run_folder import RunFolder
 from jobs import ledger
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -35,9 +37,41 @@ class RunStatus:
     error: str | None
 
 
+def read_json(path: Path) -> dict[str, Any] | None:
+    """A small JSON file of the run folder, or None (with a warning naming it) when it is
+    missing, empty, torn or not an object: one bad file must not break status for every run."""
+    try:
+        value = json.loads(path.read_text())
+    except FileNotFoundError:
+        return None
+    except (OSError, ValueError) as e:
+        log.warning("%s is unreadable (%s); ignored", path, " ".join(str(e).split())[:120])
+        return None
+    if not isinstance(value, dict):
+        log.warning("%s does not hold a JSON object; ignored", path)
+        return None
+    return value
+
+
 def job_info(run: RunFolder) -> dict[str, Any] | None:
-    path = run.root / "job.json"
-    return json.loads(path.read_text()) if path.exists() else None
+    info = read_json(run.job_path)
+    if info is not None and not {"cluster", "job_id"} <= info.keys():
+        log.warning("%s lacks cluster or job_id; ignored", run.job_path)
+        return None
+    return info
+
+
+def process_start_ticks(pid: int) -> int | None:
+    """When process ``pid`` started (clock ticks since boot, /proc/PID/stat field 22), or None
+    when it does not exist or is a zombie. With the PID it names one process: PIDs are reused."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return None
+    fields = stat[stat.rindex(")") + 2 :].split()  # the command name may hold spaces
+    if fields[0] == "Z":  # a finished child that no one reaped is not alive
+        return None
+    return int(fields[19])
 
 
 def live_state(info: dict[str, Any] | None) -> str | None:
@@ -45,17 +79,13 @@ def live_state(info: dict[str, Any] | None) -> str | None:
     if not info:
         return None
     job_id = str(info["job_id"])
-    if info["cluster"] == "local":
-        pid = int(job_id)
-        try:
-            os.kill(pid, 0)
-        except (ProcessLookupError, PermissionError):
+    if info["cluster"] in ("local", "debug"):
+        pid = info.get("pid", job_id)
+        if not str(pid).isdigit():
             return None
-        try:  # a finished child that no one reaped is a zombie: not alive
-            if Path(f"/proc/{pid}/stat").read_text().split()[2] == "Z":
-                return None
-        except OSError:
-            return None
+        started = process_start_ticks(int(pid))
+        if started is None or ("start_ticks" in info and started != info["start_ticks"]):
+            return None  # gone, or its PID now belongs to another process
         return "RUNNING"
     if info["cluster"] == "slurm":
         try:
@@ -72,11 +102,18 @@ def live_state(info: dict[str, Any] | None) -> str | None:
 def run_status(run: RunFolder) -> RunStatus | None:
     if not run.spec_path.exists():
         return None
-    spec = json.loads(run.spec_path.read_text())
-    total = int(spec["schedule"]["total_steps"])
+    spec = read_json(run.spec_path)
+    try:
+        total = int(spec["schedule"]["total_steps"])  # type: ignore[index]
+    except (TypeError, KeyError, ValueError):
+        seed = run.root.name.removeprefix("seed-")
+        return RunStatus(
+            run.root.parent.name, int(seed) if seed.isdigit() else -1, "unreadable", 0, 0, None, "-", "-",
+            None, None, None, f"{run.spec_path} is empty, torn or not a spec",
+        )  # fmt: skip
     latest = ckpt_io.latest_verified(run.checkpoints, need_replay=False, deep=False)
     newest = None if latest is None else latest.step
-    progress = json.loads(run.progress.read_text()) if run.progress.exists() else {}
+    progress = read_json(run.progress) or {}
     step = int(progress.get("step", newest or 0))
     records = ledger.read(run.ledger)
     summary = ledger.summarize(records)
@@ -105,8 +142,8 @@ def run_status(run: RunFolder) -> RunStatus | None:
     if summary.lost:
         causes += (", " if causes else "") + f"killed {summary.lost}"
     return RunStatus(
-        spec["name"],
-        int(spec["seed"]),
+        str(spec.get("name", run.root.parent.name)),
+        int(spec.get("seed", -1)),
         state,
         step,
         total,

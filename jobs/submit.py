@@ -24,6 +24,7 @@ from jobs import ledger
 from jobs.catalogue import SpecError
 from jobs.job import TrainingJob
 from jobs.spec import ExperimentSpec
+from jobs.status import process_start_ticks
 
 CLUSTERS = ("auto", "local", "slurm", "debug")
 RESUBMIT_MAY_CHANGE = ("resources", "fault")  # spec sections a resubmit may change
@@ -221,10 +222,12 @@ def submit(specs: list[ExperimentSpec], runs_root: Path, cluster: str) -> list[S
     out = []
     for spec, run, job in zip(specs, runs, jobs_, strict=True):
         ledger.record_submit(run.ledger, str(job.job_id), cluster)
-        atomic_write_text(
-            run.root / "job.json",
-            json.dumps({"cluster": cluster, "job_id": str(job.job_id), "logs": str(job.paths.stdout)}) + "\n",
-        )
+        info: dict[str, Any] = {"cluster": cluster, "job_id": str(job.job_id), "logs": str(job.paths.stdout)}
+        if cluster == "local":  # a PID alone may later name another process
+            info["start_ticks"] = process_start_ticks(int(job.job_id))
+        elif cluster == "debug":  # runs in this very process
+            info["pid"], info["start_ticks"] = os.getpid(), process_start_ticks(os.getpid())
+        atomic_write_text(run.job_path, json.dumps(info) + "\n")
         out.append(Submitted(spec, run, job))
     return out
 

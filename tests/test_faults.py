@@ -99,3 +99,113 @@ def test_a_malformed_manifest_is_a_checkpoint_error(tmp_path, damage):
     with pytest.raises(ck.CheckpointError):
         ck.verify(c.path)
     assert ck.latest_verified(tmp_path, need_replay=False) is None
+
+
+def test_a_second_attempt_in_a_held_run_folder_touches_nothing(tmp_path, caplog):
+    """Item 10: another process holds the run (a split brain after a requeue): this attempt
+    neither records itself nor cleans or writes a checkpoint."""
+    import subprocess
+    import sys
+    import time
+
+    from jobs.job import TrainingJob
+
+    spec = ram_spec()
+    run = RunFolder.of(tmp_path, spec.name, spec.seed)
+    run.checkpoints.mkdir(parents=True)
+    inflight = run.checkpoints / ".tmp-step-0000000500-99999"  # the other attempt's write
+    inflight.mkdir()
+    holder = subprocess.Popen(
+        [
+            sys.executable,
+            "-c",
+            "import sys, time; from dqn_core.run_folder import RunFolder\n"
+            f"from pathlib import Path\nwith RunFolder(Path({str(run.root)!r})).exclusive():\n"
+            "    print('held', flush=True); time.sleep(60)",
+        ],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        before = sorted(p.name for p in run.root.rglob("*"))
+        t = time.monotonic()
+        job = TrainingJob(spec, str(tmp_path))
+        import jobs.job
+
+        jobs.job.LOCK_WAIT_S = 1.0
+        assert job() == "busy"
+        assert time.monotonic() - t < 30
+        assert sorted(p.name for p in run.root.rglob("*")) == before  # no ledger, no cleaning
+        assert inflight.exists()
+        assert "in use by another attempt" in caplog.text and '"pid"' in caplog.text
+    finally:
+        holder.kill()
+        holder.wait()
+    # the holder died (SIGKILL): the kernel released the lock, and the run goes on
+    assert train(spec, run).status == "finished"
+
+
+def test_a_torn_ledger_line_never_swallows_the_next_record(tmp_path):
+    """Item 4: a kill mid-append left no newline; the next start was glued on and lost."""
+    from jobs import ledger
+
+    path = tmp_path / "attempts.jsonl"
+    assert ledger.start_attempt(path, "1") == 1
+    with open(path, "a") as f:
+        f.write('{"event": "end", "attempt": 1, "cau')  # killed mid-write
+    assert ledger.start_attempt(path, "2") == 2
+    ledger.end_attempt(path, 2, "finished", 100)
+    records = ledger.read(path)
+    assert [(r["event"], r["attempt"]) for r in records] == [("start", 1), ("start", 2), ("end", 2)]
+    assert records[0]["code"]  # the code version each attempt ran
+    assert ledger.summarize(records).lost == 1
+
+
+def test_crash_retries_count_per_submission(tmp_path):
+    """Item 6: crashes counted over the run's whole life; a resubmit starts the count anew."""
+    from jobs import ledger
+
+    path = tmp_path / "attempts.jsonl"
+    ledger.record_submit(path, "1", "local")
+    for attempt in (1, 2, 3):
+        ledger.start_attempt(path, "1")
+        ledger.end_attempt(path, attempt, "crash", 0, "boom")
+    assert ledger.summarize(ledger.read(path)).crashes_since_submit == 3
+    ledger.record_submit(path, "2", "local")
+    s = ledger.summarize(ledger.read(path))
+    assert (s.crashes, s.crashes_since_submit) == (3, 0)
+
+
+def test_a_reused_pid_is_not_our_job(tmp_path):
+    """Item 5: a finished local job's PID taken by an unrelated process looked alive."""
+    import os
+
+    from jobs.status import live_state, process_start_ticks
+
+    me = os.getpid()
+    assert live_state({"cluster": "local", "job_id": str(me), "start_ticks": process_start_ticks(me)})
+    assert live_state({"cluster": "local", "job_id": str(me), "start_ticks": 1}) is None
+
+
+@pytest.mark.parametrize("name", ["spec.json", "job.json", "progress.json"])
+def test_status_survives_an_empty_file(tmp_path, caplog, name):
+    """Item 11: an empty spec.json, job.json or progress.json broke `make status` for all runs."""
+    from jobs.status import all_runs, format_table, run_status
+
+    spec = ram_spec()
+    for seed in (0, 1):
+        run = RunFolder.of(tmp_path, spec.name, seed)
+        run.root.mkdir(parents=True)
+        run.spec_path.write_text(spec.model_copy(update={"seed": seed}).to_json())
+        run.job_path.write_text('{"cluster": "local", "job_id": "999999999", "logs": "x"}')
+        run.progress.write_text('{"step": 10, "steps_per_s": 5.0}')
+    (RunFolder.of(tmp_path, spec.name, 0).root / name).write_text("")
+    statuses = [run_status(r) for r in all_runs(tmp_path)]
+    assert [s.seed for s in statuses] == [0, 1]  # every run still listed
+    assert statuses[1].step == 10 and statuses[1].state == "lost"
+    table = format_table(statuses)
+    if name == "spec.json":
+        assert statuses[0].state == "unreadable" and "spec.json is empty, torn" in table
+    else:
+        assert f"{name} is unreadable" in caplog.text

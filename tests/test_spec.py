@@ -83,6 +83,31 @@ def _submit(tmp_path: Path, *args: str) -> subprocess.CompletedProcess:
         ["--exp", "smoke-ram", "--seed", "minus-one"],
         ["--exp", "smoke-ram", "--seeds", "4-x"],
         ["--exp", "smoke-ram", "--cluster", "moon"],
+        # issue 10 item 2: names are names, never paths
+        ["--exp", "../smoke-ram"],
+        ["--exp", str(ROOT / "jobs" / "experiments" / "smoke-ram")],
+        ["--exp", "x" * 300],
+        ["--exp", "smoke-ram", "--overrides", "name=../../outside"],
+        # item 3: no control characters reach an sbatch line; the project's own options stay
+        ["--exp", "smoke-ram", "--overrides", """'resources.partition="gpu\necho pwned"'"""],
+        ["--exp", "smoke-ram", "--overrides", """'resources.extra_sbatch={signal="B:USR2@1"}'"""],
+        ["--exp", "smoke-ram", "--overrides", """'resources.extra_sbatch={"x\ny"="1"}'"""],
+        # item 12: each a message now, not a traceback or a crash later
+        ["--exp", "smoke-ram", "--seed", "²"],
+        ["--exp", "smoke-ram", "--seed", str(2**31)],
+        ["--exp", "smoke-ram", "--seeds", f"0,{2**64}"],
+        ["--exp", "smoke-ram", "--overrides", "replay.capacity=true"],
+        ["--exp", "smoke-ram", "--overrides", "agent.mlp_hidden_sizes=[-1]"],
+        ["--exp", "smoke-ram", "--overrides", "agent.adam_eps=inf"],
+        ["--exp", "smoke-ram", "--overrides", "agent.learning_rate=nan"],
+        [
+            "--exp",
+            "smoke-ram",
+            "--overrides",
+            "replay.capacity=1 replay.batch_size=1 schedule.learning_starts=1",
+        ],
+        ["--exp", "image-1m-buffer", "--overrides", "replay.capacity=10000000 resources.mem_gb=16"],
+        ["--exp", "smoke-ram", "--overrides", "'replay.capacity=\"3000'"],
     ],
 )
 def test_cli_bad_input_one_message_nonzero_nothing_written(tmp_path, args):
@@ -105,3 +130,28 @@ def test_cli_refuses_a_different_spec_in_an_existing_run_folder(tmp_path):
     out = _submit(tmp_path, "--exp", "smoke-ram", "--cluster", "local", "--overrides", "replay.capacity=3000")
     assert out.returncode == 2 and "differs in: replay.capacity" in out.stderr
     assert sorted(p.name for p in run.iterdir()) == ["spec.json"]
+
+
+def test_cli_runs_naming_a_file_is_a_message(tmp_path):
+    (tmp_path / "runs").write_text("not a folder")
+    out = _submit(tmp_path, "--exp", "smoke-ram", "--cluster", "local")
+    assert out.returncode == 2 and "is a file, not a folder" in out.stderr and "Traceback" not in out.stderr
+
+
+def test_a_field_added_later_and_resources_may_differ_on_resubmit(tmp_path):
+    """Issue 11: a run folder written before a field existed is no different spec; issue 10
+    item 6: resources.* may change on a resubmit (the science may not)."""
+    from jobs.submit import check_run_folder
+
+    run = tmp_path / "smoke-ram" / "seed-0"
+    run.mkdir(parents=True)
+    old = load_experiment("smoke-ram").model_dump(mode="json")
+    del old["env"]["stack_padding"]  # as written before the field existed
+    (run / "spec.json").write_text(json.dumps(old))
+    check_run_folder(load_experiment("smoke-ram"), tmp_path)
+    check_run_folder(load_experiment("smoke-ram", overrides=["resources.max_failures=10"]), tmp_path)
+    with pytest.raises(SpecError, match=r"differs in: env.stack_padding"):
+        check_run_folder(load_experiment("smoke-ram", overrides=["env.stack_padding=repeat"]), tmp_path)
+    (run / "spec.json").write_text("")  # torn
+    with pytest.raises(SpecError, match=r"spec.json is unreadable"):
+        check_run_folder(load_experiment("smoke-ram"), tmp_path)
