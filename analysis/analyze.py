@@ -6,6 +6,7 @@ import json
 import logging
 import os
 import sys
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -107,15 +108,18 @@ def analyze(
             summary_path = tables.partition_dir(
                 results_root, "summary", spec.name, spec.seed
             ) / tables.file_name(c.step, protocol.protocol_id)
-            if summary_path.exists():
-                report.skipped_done += 1
-                continue
-            todo.append((c, summary_path))
-        for n, (c, summary_path) in enumerate(todo, start=1):
-            keys = checkpoint_keys(spec, c, protocol)
             episodes_path = tables.partition_dir(
                 results_root, "episodes", spec.name, spec.seed
             ) / tables.file_name(c.step, protocol.protocol_id)
+            sha = c.manifest["files"]["model.pt"]["sha256"]
+            for path in (summary_path, episodes_path):
+                _set_aside_if_stale(path, sha)
+            if summary_path.exists():
+                report.skipped_done += 1
+                continue
+            todo.append((c, summary_path, episodes_path))
+        for n, (c, summary_path, episodes_path) in enumerate(todo, start=1):
+            keys = checkpoint_keys(spec, c, protocol)
             if not episodes_path.exists():
                 net, _ = load_network(spec, ck.load_torch(c, "model", device), device)
                 episodes = _evaluate_with_progress(
@@ -144,6 +148,22 @@ def analyze(
             report.evaluated += 1
             report.episodes += int(rewards.size)
     return report
+
+
+def _set_aside_if_stale(path: Path, checkpoint_sha256: str) -> None:
+    """Rows of a checkpoint since rewritten at the same step (a resume from older weights)
+    describe other weights: move them aside (``.stale-*`` is never read) to evaluate anew."""
+    if not path.exists():
+        return
+    try:
+        stored = set(pq.read_table(path, columns=["checkpoint_sha256"]).column(0).to_pylist())
+    except (OSError, pa.ArrowException) as e:
+        log.warning("%s is unreadable (%s): evaluating that checkpoint again", path, e)
+        stored = set()
+    if stored != {checkpoint_sha256}:
+        aside = path.with_name(f".stale-{time.strftime('%Y%m%dT%H%M%S')}-{path.name}")
+        os.replace(path, aside)
+        log.warning("%s was of other weights at that step: moved aside to %s", path, aside.name)
 
 
 def _evaluate_with_progress(

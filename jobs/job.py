@@ -77,10 +77,17 @@ class TrainingJob:
             ledger.end_attempt(run.ledger, attempt, "crash", step, error)
             crashes = ledger.summarize(ledger.read(run.ledger)).crashes_since_submit
             log.error("attempt %d crashed at checkpoint step %s:\n%s", attempt, step, traceback.format_exc())
-            if crashes <= spec.resources.max_failures and env.activated():
+            # CLUSTER=debug runs in the submitting process: nothing can requeue it
+            requeueable = env.activated() and env.cluster != "debug"
+            if crashes <= spec.resources.max_failures and requeueable:
                 log.info("crash %d of %d allowed: requeueing", crashes, spec.resources.max_failures)
                 env._requeue(0)  # SLURM: scontrol requeue; local: exit code 144 reruns the job
                 sys.exit(-1)
+            if crashes <= spec.resources.max_failures:  # debug: stop, and say how to go on
+                raise RunFailed(
+                    f"{spec.name} seed {spec.seed} crashed (CLUSTER=debug does not requeue; submit "
+                    f"again to resume from the newest checkpoint): {error}"
+                ) from e
             ledger.end_attempt(
                 run.ledger, attempt, "failed", step, f"gave up after {crashes} crashes; last: {error}"
             )

@@ -137,7 +137,11 @@ def _check_checkpoint_reachable(spec: ExperimentSpec, runs_root: Path) -> None:
 def make_executor(spec: ExperimentSpec, cluster: str, folder: Path) -> submitit.Executor:
     """Map ``spec.resources`` onto submitit's parameters for ``cluster``."""
     r = spec.resources
-    executor = submitit.AutoExecutor(folder=folder, cluster=cluster, slurm_max_num_timeout=r.max_timeouts)
+    executor: submitit.Executor
+    if cluster == "local":  # the local executor itself: AutoExecutor hides its timeout options
+        executor = submitit.LocalExecutor(folder=folder, max_num_timeout=r.max_timeouts)
+    else:
+        executor = submitit.AutoExecutor(folder=folder, cluster=cluster, slurm_max_num_timeout=r.max_timeouts)
     params: dict[str, Any] = {
         "name": f"{spec.name}",
         "timeout_min": r.time_limit_min,
@@ -146,6 +150,8 @@ def make_executor(spec: ExperimentSpec, cluster: str, folder: Path) -> submitit.
         "tasks_per_node": 1,
         "nodes": 1,
     }
+    if cluster == "local":
+        params["signal_delay_s"] = r.warning_lead_s  # else submitit's 30 s
     if cluster == "slurm":
         if r.gpus:
             params["gpus_per_node"] = r.gpus

@@ -172,3 +172,26 @@ def test_summary_statistics_by_hand():
     assert stats["reward_mean"] == 4.0 and stats["reward_median"] == 2.0
     assert stats["reward_iqm"] == 2.0 and stats["n_truncated"] == 1
     assert stats["human_normalized_mean"] == pytest.approx((4.0 - 1.7) / (30.5 - 1.7))
+
+
+def test_a_checkpoint_rewritten_at_its_step_is_evaluated_anew(runs, tmp_path, caplog):
+    """Issue 10 item 13: rows were keyed by step alone, so a checkpoint rewritten at the same
+    step (a resume from older weights) kept the rows of the weights it replaced."""
+    copy = tmp_path / "runs"
+    shutil.copytree(runs, copy)
+    analyze(copy, tmp_path / "res", "smoke-ram", None, PROTOCOL)
+    checkpoints = copy / "smoke-ram" / "seed-0" / "checkpoints"
+    newest = ck.verify(checkpoints / "step-0000003000")
+    state = {k: v for k, v in ck.load_state(newest).items()}
+    weights = ck.load_torch(ck.verify(checkpoints / "step-0000001000"), "model")
+    shutil.rmtree(newest.path)
+    ck.write_checkpoint(newest.path, 3000, {"model": weights}, {}, state)  # other weights, same step
+    report = analyze(copy, tmp_path / "res", "smoke-ram", None, PROTOCOL)
+    assert (report.evaluated, report.skipped_done) == (1, 2)
+    assert "was of other weights at that step" in caplog.text
+    summary = tables.read(tmp_path / "res", "summary")
+    assert summary.num_rows == 3  # the stale row is not read any more
+    by_step = dict(
+        zip(summary["checkpoint_step"].to_pylist(), summary["checkpoint_sha256"].to_pylist(), strict=True)
+    )
+    assert by_step[3000] == by_step[1000]

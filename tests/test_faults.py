@@ -209,3 +209,12 @@ def test_status_survives_an_empty_file(tmp_path, caplog, name):
         assert statuses[0].state == "unreadable" and "spec.json is empty, torn" in table
     else:
         assert f"{name} is unreadable" in caplog.text
+
+
+def test_local_jobs_honour_max_timeouts_and_warning_lead(tmp_path):
+    """Item 7: local jobs took submitit's local defaults (3 timeouts, a warning 30 s early)."""
+    from jobs.submit import make_executor
+
+    spec = ram_spec(resources__max_timeouts=17, resources__warning_lead_s=77)
+    ex = make_executor(spec, "local", tmp_path / "%j")
+    assert ex.max_num_timeout == 17 and ex.parameters["signal_delay_s"] == 77
