@@ -6,8 +6,11 @@ retry, a manual resubmit) resumes the same way: from the run folder's newest che
 
 from __future__ import annotations
 
+import datetime
 import logging
+import os
 import signal
+import subprocess
 import sys
 import threading
 import time
@@ -58,8 +61,9 @@ class TrainingJob:
         job_id = env.job_id if env.activated() else "debug"
         attempt = ledger.start_attempt(run.ledger, job_id)
         started_s = time.monotonic()
-        warned = threading.Event()
+        warned, terminated = threading.Event(), threading.Event()
         forward = _intercept_warning_signal(warned)
+        _checkpoint_on_sigterm(warned, terminated)
         log.info("attempt %d of %s seed %d (job %s) in %s", attempt, spec.name, spec.seed, job_id, run.root)
         crashes_before = ledger.summarize(ledger.read(run.ledger)).crashes
 
@@ -95,11 +99,24 @@ class TrainingJob:
                 f"{spec.name} seed {spec.seed} failed after {crashes} crashes since it was submitted; "
                 f"last: {error}"
             ) from e
+        if outcome.status == "stopped" and terminated.is_set():
+            # SLURM pre-empts (and scancel ends) with SIGTERM, then SIGKILL after GraceTime;
+            # SLURM itself requeues a pre-empted job, so no requeue of ours (nor of a cancel)
+            ledger.end_attempt(run.ledger, attempt, "preempted", outcome.step, "SIGTERM")
+            return "stopped"
         if outcome.status == "stopped":
-            elapsed_s = time.monotonic() - started_s
-            limit_s = spec.resources.time_limit_min * 60
-            timed_out = elapsed_s >= min(0.8 * limit_s, limit_s - 600)
+            timed_out = _near_time_limit(spec, time.monotonic() - started_s)
             ledger.end_attempt(run.ledger, attempt, "timeout" if timed_out else "preempted", outcome.step)
+            timeouts = ledger.summarize(ledger.read(run.ledger)).timeouts_since_submit
+            if timed_out and timeouts > spec.resources.max_timeouts:
+                ledger.end_attempt(
+                    run.ledger,
+                    attempt,
+                    "failed",
+                    outcome.step,
+                    f"gave up after {timeouts} timeouts "
+                    f"(resources.max_timeouts={spec.resources.max_timeouts})",
+                )
             forward()  # submitit's own handler: checkpoint() -> requeue -> exit
             return "stopped"
         ledger.end_attempt(run.ledger, attempt, outcome.status, outcome.step)
@@ -128,6 +145,37 @@ def _intercept_warning_signal(warned: threading.Event) -> Any:
             original(sig, None)
 
     return forward
+
+
+def _checkpoint_on_sigterm(warned: threading.Event, terminated: threading.Event) -> None:
+    """SIGTERM (SLURM's pre-emption and scancel, a local kill) finishes the step and writes a
+    full checkpoint, as the warning signal does: without it up to a checkpoint interval is lost."""
+
+    def on_term(signum: int, frame: Any) -> None:
+        log.warning("SIGTERM: checkpointing after this step, then exiting")
+        terminated.set()
+        warned.set()
+
+    signal.signal(signal.SIGTERM, on_term)
+
+
+def _near_time_limit(spec: ExperimentSpec, elapsed_s: float) -> bool:
+    """Whether a warning signal means the time limit (else a pre-emption). On SLURM from the
+    job's own end time (``squeue %e``, which a pre-emption does not move close); elsewhere, or
+    when SLURM cannot be asked, from this attempt's elapsed time. Either way "close" means
+    within the warning lead plus a minute of slack for the signal's delivery."""
+    lead_s = spec.resources.warning_lead_s + 60
+    job_id = os.environ.get("SLURM_JOB_ID")
+    if job_id:
+        try:
+            out = subprocess.run(
+                ["squeue", "-h", "-j", job_id, "-o", "%e"], capture_output=True, text=True, timeout=20
+            )
+            end = datetime.datetime.fromisoformat(out.stdout.strip())
+            return (end - datetime.datetime.now()).total_seconds() <= lead_s
+        except (OSError, subprocess.TimeoutExpired, ValueError):
+            pass
+    return elapsed_s >= spec.resources.time_limit_min * 60 - lead_s
 
 
 def _newest_step(run: RunFolder) -> int | None:

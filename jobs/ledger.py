@@ -57,6 +57,7 @@ class Summary:
     lost: int  # started, never ended
     last: dict[str, Any] | None
     crashes_since_submit: int  # what ``resources.max_failures`` caps: each submission starts anew
+    timeouts_since_submit: int  # what ``resources.max_timeouts`` caps
 
     @property
     def crashes(self) -> int:
@@ -68,16 +69,18 @@ def summarize(records: list[dict[str, Any]]) -> Summary:
     end_records = [r for r in records if r.get("event") == "end"]
     ends = {r.get("attempt") for r in end_records}
     by_cause: dict[str, int] = {}
-    crashes_since_submit = 0
+    crashes_since_submit = timeouts_since_submit = 0
     for r in records:
         if r.get("event") == "submit":
-            crashes_since_submit = 0
+            crashes_since_submit = timeouts_since_submit = 0
         elif r.get("event") == "end":
             cause = str(r.get("cause"))
             by_cause[cause] = by_cause.get(cause, 0) + 1
             crashes_since_submit += cause == "crash"
+            timeouts_since_submit += cause == "timeout"
     lost = sum(1 for s in starts[:-1] if s.get("attempt") not in ends)
-    return Summary(len(starts), by_cause, lost, records[-1] if records else None, crashes_since_submit)
+    last = records[-1] if records else None
+    return Summary(len(starts), by_cause, lost, last, crashes_since_submit, timeouts_since_submit)
 
 
 def code_version() -> str:

@@ -218,3 +218,39 @@ def test_local_jobs_honour_max_timeouts_and_warning_lead(tmp_path):
     spec = ram_spec(resources__max_timeouts=17, resources__warning_lead_s=77)
     ex = make_executor(spec, "local", tmp_path / "%j")
     assert ex.max_num_timeout == 17 and ex.parameters["signal_delay_s"] == 77
+
+
+def test_preemption_is_not_a_timeout_for_short_limits(monkeypatch):
+    """Item 8: with time_limit_min <= 10 every warning counted as a timeout."""
+    from jobs.job import _near_time_limit
+
+    monkeypatch.delenv("SLURM_JOB_ID", raising=False)
+    spec = ram_spec(resources__time_limit_min=5, resources__warning_lead_s=30)
+    assert not _near_time_limit(spec, elapsed_s=60)  # a warning a minute in: pre-empted
+    assert _near_time_limit(spec, elapsed_s=5 * 60 - 30)  # at the warning lead: the time limit
+    long = ram_spec(resources__time_limit_min=1440)
+    assert not _near_time_limit(long, elapsed_s=0.85 * 1440 * 60)  # 80% was "timeout" before
+
+
+@pytest.mark.slow
+def test_sigterm_writes_a_full_checkpoint_and_the_run_resumes(tmp_path):
+    """Item 9: SIGTERM (SLURM's pre-emption, scancel) was ignored: up to an interval lost."""
+    import signal
+    import subprocess
+    import sys
+
+    from tests.helpers import ROOT, ledger, progress_step, wait_for
+
+    runs = tmp_path / "runs"
+    cmd = [sys.executable, "-m", "jobs", "submit", "--exp", "smoke-ram", "--cluster", "debug"]
+    args = ["--runs", str(runs), "--overrides", "schedule.total_steps=20000 schedule.log_every_steps=100"]
+    proc = subprocess.Popen(cmd + args, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    run = runs / "smoke-ram" / "seed-0"
+    wait_for(lambda: progress_step(run) >= 1_300, 120, "the run to pass step 1,300")
+    proc.send_signal(signal.SIGTERM)
+    out, _ = proc.communicate(timeout=120)
+    ends = [r for r in ledger(run) if r["event"] == "end"]
+    assert [(r["cause"], r["error"]) for r in ends] == [("preempted", "SIGTERM")], out
+    stopped_at = ends[0]["step"]
+    assert stopped_at > 1_300 and stopped_at % 1_000  # a checkpoint off the schedule: at the signal
+    assert ck.verify(RunFolder(run).checkpoint_dir(stopped_at)).has_replay
