@@ -113,6 +113,9 @@ def _wait(submitted: list) -> int:
     status = 0
     for s in submitted:
         try:
+            if s.job.__class__.__name__ == "SlurmJob" and not _slurm_result_comes(s):
+                status = 1
+                continue
             result = s.job.result()
             print(f"{s.spec.name} seed {s.spec.seed}: {result}")
         except Exception as e:  # the job's own error, already in its log
@@ -124,6 +127,38 @@ def _wait(submitted: list) -> int:
             print(f"  log: {s.job.paths.stderr}", file=sys.stderr)
             status = 1
     return status
+
+
+GONE_GRACE_S = 90  # a job missing from squeue this long is gone (a requeue shows as PENDING)
+
+
+def _slurm_result_comes(s) -> bool:
+    """Wait for a SLURM job's result without an accounting database: True once its result
+    file exists; False (with the run folder's own account) once the job has left the queue
+    without one (killed for memory, scancel, a failed requeue), instead of waiting forever."""
+    import time
+
+    from jobs import ledger
+    from jobs.status import live_state
+
+    info = {"cluster": "slurm", "job_id": str(s.job.job_id)}
+    gone_since: float | None = None
+    while not s.job.paths.result_pickle.exists():
+        if live_state(info) is None:
+            gone_since = gone_since or time.monotonic()
+            if time.monotonic() - gone_since > GONE_GRACE_S:
+                last = ledger.summarize(ledger.read(s.run.ledger)).last or {}
+                seen = f"last ledger record: {last.get('event')} {last.get('cause') or ''}".strip()
+                print(
+                    f"{s.spec.name} seed {s.spec.seed}: job {s.job.job_id} left the queue without a "
+                    f"result ({seen}); see make status and {s.job.paths.stderr}",
+                    file=sys.stderr,
+                )
+                return False
+        else:
+            gone_since = None
+        time.sleep(2)
+    return True
 
 
 def cmd_status(args: argparse.Namespace) -> int:

@@ -175,3 +175,21 @@ def test_a_job_sbatch_refuses_leaves_nothing_behind(tmp_path):
     out = make("submit", "EXP=smoke-ram", "CLUSTER=slurm", f"RUNS={runs}", "OVERRIDES=resources.gpus=1")
     assert out.returncode != 0 and "slurm refused the job" in out.stderr and "Traceback" not in out.stderr
     assert not runs.exists()
+
+
+def test_wait_returns_when_the_job_dies_without_a_result(tmp_path):
+    """Issue 10 item 15: WAIT=1 waited forever for a job killed without a result (no sacct)."""
+    import sys
+    import time
+
+    runs = tmp_path / "runs"
+    run = runs / "smoke-ram" / "seed-0"
+    cmd = [sys.executable, "-m", "jobs", "submit", "--exp", "smoke-ram", "--cluster", "slurm", "--wait"]
+    args = ["--runs", str(runs), "--overrides", LONG]
+    waiter = subprocess.Popen(cmd + args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    wait_for(lambda: progress_step(run) >= 200, 120, "the job to run")
+    subprocess.run(["scancel", "--signal=KILL", job_id(run)], check=True)  # like an OOM kill
+    t = time.monotonic()
+    _, err = waiter.communicate(timeout=300)
+    assert waiter.returncode == 1 and "left the queue without a result" in err, err
+    assert time.monotonic() - t < 240
