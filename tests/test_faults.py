@@ -247,6 +247,10 @@ def test_sigterm_writes_a_full_checkpoint_and_the_run_resumes(tmp_path):
     proc = subprocess.Popen(cmd + args, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     run = runs / "smoke-ram" / "seed-0"
     wait_for(lambda: progress_step(run) >= 1_300, 120, "the run to pass step 1,300")
+    from jobs.status import run_status
+
+    live = run_status(RunFolder(run))  # item 5: a CLUSTER=debug run in progress is running
+    assert live is not None and live.state == "running" and live.eta_s is not None
     proc.send_signal(signal.SIGTERM)
     out, _ = proc.communicate(timeout=120)
     ends = [r for r in ledger(run) if r["event"] == "end"]

@@ -80,14 +80,16 @@ def test_node_failure_requeue_resumes_from_the_checkpoint(tmp_path):
     run = runs / "smoke-ram" / "seed-0"
     submit(runs, LONG)
     wait_for(lambda: progress_step(run) >= 4500, 240, "step 4500")
-    subprocess.run(["scontrol", "requeue", job_id(run)], check=True)  # no warning, like a lost node
+    subprocess.run(["scontrol", "requeue", job_id(run)], check=True)  # no USR2 warning: only SIGTERM
     wait_for(lambda: ends(run)[-1:] == ["finished"], 400, "the run to finish")
     starts = [r for r in ledger(run) if r["event"] == "start"]
-    assert len(starts) == 2 and ends(run) == ["finished"]  # the first attempt never got to say goodbye
+    assert len(starts) == 2 and ends(run) == ["preempted", "finished"]
+    first_end = next(r for r in ledger(run) if r["event"] == "end")
+    assert first_end["error"] == "SIGTERM"  # issue 10 item 9: SIGTERM writes a full checkpoint
     log = (run / "logs" / job_id(run) / f"{job_id(run)}_0_log.out").read_text()
     resumed = [int(x.split("at step ")[1]) for x in log.splitlines() if "resumed from" in x]
-    assert len(resumed) == 1 and 4000 <= resumed[0] < 12000  # redone: only the steps since that checkpoint
-    assert "killed 1" in make("status", f"RUNS={runs}").stdout
+    assert resumed == [first_end["step"]] and first_end["step"] >= 4500  # nothing redone
+    assert "preempted 1" in make("status", f"RUNS={runs}").stdout
 
 
 def test_a_job_that_always_crashes_stops_after_max_failures(tmp_path):
