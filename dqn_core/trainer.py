@@ -116,8 +116,15 @@ def precision_for(requested: Literal["fp32", "bf16"], device: torch.device) -> L
 
 
 def threads_for(spec: ExperimentSpec) -> int:
-    """``agent.torch_threads``, else the job's CPUs capped by the cores this process may use."""
-    return spec.agent.torch_threads or max(1, min(spec.resources.cpus, len(os.sched_getaffinity(0))))
+    """``agent.torch_threads``, else the job's CPUs, capped by the cores this process may use:
+    more threads than cores spin against each other in every reduction (many times slower)."""
+    usable = len(os.sched_getaffinity(0))
+    wanted = spec.agent.torch_threads or spec.resources.cpus
+    if spec.agent.torch_threads and wanted > usable:
+        log.warning(
+            "agent.torch_threads=%d, but this process may use %d cores: using %d", wanted, usable, usable
+        )
+    return max(1, min(wanted, usable))
 
 
 def keep_freed_memory() -> None:

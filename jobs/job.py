@@ -45,25 +45,34 @@ class TrainingJob:
 
     def __call__(self) -> str:
         _setup_logging()
+        # the signal handlers first: a warning or SIGTERM that comes while the attempt waits
+        # for the lock or starts up is kept, and acted on after the first step
+        started_s = time.monotonic()
+        warned, terminated = threading.Event(), threading.Event()
+        forward = _intercept_warning_signal(warned)
+        _checkpoint_on_sigterm(warned, terminated)
         run = RunFolder.of(self.runs_root, self.spec.name, self.spec.seed)
         try:
             # one attempt per run folder; a requeued attempt may find its predecessor still
             # writing its last checkpoint, so it waits a little before giving up
             with run.exclusive(wait_s=LOCK_WAIT_S):
-                return self._attempt(run)
+                return self._attempt(run, started_s, warned, terminated, forward)
         except RunBusy as e:
             log.error("not started, nothing touched: %s", e)
             return "busy"
 
-    def _attempt(self, run: RunFolder) -> str:
+    def _attempt(
+        self,
+        run: RunFolder,
+        started_s: float,
+        warned: threading.Event,
+        terminated: threading.Event,
+        forward: Any,
+    ) -> str:
         spec = self.spec
         env = submitit.JobEnvironment()
         job_id = env.job_id if env.activated() else "debug"
         attempt = ledger.start_attempt(run.ledger, job_id)
-        started_s = time.monotonic()
-        warned, terminated = threading.Event(), threading.Event()
-        forward = _intercept_warning_signal(warned)
-        _checkpoint_on_sigterm(warned, terminated)
         log.info("attempt %d of %s seed %d (job %s) in %s", attempt, spec.name, spec.seed, job_id, run.root)
         crashes_before = ledger.summarize(ledger.read(run.ledger)).crashes
 

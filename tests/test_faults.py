@@ -258,3 +258,14 @@ def test_sigterm_writes_a_full_checkpoint_and_the_run_resumes(tmp_path):
     stopped_at = ends[0]["step"]
     assert stopped_at > 1_300 and stopped_at % 1_000  # a checkpoint off the schedule: at the signal
     assert ck.verify(RunFolder(run).checkpoint_dir(stopped_at)).has_replay
+
+
+def test_torch_threads_beyond_the_cores_are_capped_with_a_warning(caplog):
+    """Item 12: agent.torch_threads beyond the cores oversubscribed them in silence."""
+    import os
+
+    from dqn_core.trainer import threads_for
+
+    cores = len(os.sched_getaffinity(0))
+    assert threads_for(ram_spec(agent__torch_threads=cores + 63)) == cores
+    assert "may use" in caplog.text
