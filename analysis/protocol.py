@@ -22,6 +22,9 @@ class Protocol:
     noop_max: int = 30
     parallel_games: int = 8
     base_seed: int = 20210000
+    # a game's first stack is padded (as the run's env.stack_padding says) after the FIRE, as
+    # the replay rebuilds it; before 2026-12-14 the pre-FIRE frame was in it: other rewards
+    first_stack: str = "padded-after-fire"
 
     @property
     def protocol_id(self) -> str:

@@ -173,6 +173,7 @@ def read_manifest(folder: Path) -> dict[str, Any]:
     if (
         not isinstance(files, dict)
         or not isinstance(manifest.get("step"), int)
+        or not isinstance(manifest.get("has_replay"), bool)
         or not all(isinstance(m, dict) and {"sha256", "bytes"} <= m.keys() for m in files.values())
     ):
         raise CheckpointError(f"{folder}: manifest lacks its step or its files' sizes and hashes")

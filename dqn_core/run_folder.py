@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import fcntl
 import json
+import logging
 import os
 import socket
 import time
@@ -12,6 +13,7 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
+log = logging.getLogger(__name__)
 _HELD: set[Path] = set()  # run folders whose lock this process holds (the lock is re-entrant)
 
 
@@ -88,7 +90,10 @@ class RunFolder:
                 try:
                     fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
                     break
-                except BlockingIOError:
+                except OSError as e:
+                    if not isinstance(e, BlockingIOError):  # a file system without flock (some NFS)
+                        log.warning("no lock on %s (%s): one attempt at a time is up to you", self.root, e)
+                        break
                     if time.monotonic() >= deadline:
                         holder = os.pread(fd, 512, 0).decode("utf-8", "replace").strip() or "unknown"
                         raise RunBusy(

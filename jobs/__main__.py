@@ -15,6 +15,7 @@ from pathlib import Path
 from jobs.catalogue import SpecError, load_experiment, parse_overrides
 
 EXIT_USAGE = 2
+MAX_SEEDS = 10_000  # one job array
 
 
 def parse_seeds(text: str) -> list[int]:
@@ -25,6 +26,8 @@ def parse_seeds(text: str) -> list[int]:
             if not part:
                 continue
             lo, sep, hi = part.partition("-")
+            if sep and not 0 <= int(hi) - int(lo) < MAX_SEEDS:
+                raise SpecError(f"SEEDS={text!r}: a range of 1 to {MAX_SEEDS} seeds, low-high")
             seeds.extend(range(int(lo), int(hi) + 1) if sep else [int(lo)])
     except ValueError:
         raise SpecError(f"SEEDS={text!r}: expected a range like 0-4 or a list like 0,2,5") from None
@@ -45,9 +48,17 @@ def parse_seed(text: str) -> int:
 
 
 def runs_root_of(text: str) -> Path:
+    """``RUNS``: a folder, or a path where one can be made (nothing is created here)."""
+    if not text.strip():
+        raise SpecError("RUNS is empty: name the run root, e.g. RUNS=runs")
     root = Path(text)
     if root.exists() and not root.is_dir():
         raise SpecError(f"RUNS={text!r} is a file, not a folder")
+    parent = root
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir() or not os.access(parent, os.W_OK | os.X_OK):
+        raise SpecError(f"RUNS={text!r}: {parent} is not a folder this user can write in")
     return root
 
 
@@ -90,7 +101,7 @@ def cmd_submit(args: argparse.Namespace) -> int:
 
 
 def _refuse_if_running(specs: list, runs_root: Path) -> None:
-    from dqn_core.run_folder import RunFolder
+    from dqn_core.run_folder import RunBusy, RunFolder
     from jobs.status import job_info, live_state
 
     for spec in specs:
@@ -102,6 +113,12 @@ def _refuse_if_running(specs: list, runs_root: Path) -> None:
                 f"{spec.name} seed {spec.seed} is already {state.lower()} as job {info['job_id']}; "
                 f"see `make status`, or `make cancel EXP={spec.name} SEED={spec.seed}`"
             )
+        if run.lock_path.exists():  # an attempt the scheduler no longer lists may still run
+            try:
+                with run.exclusive():
+                    pass
+            except RunBusy as e:
+                raise SpecError(f"{spec.name} seed {spec.seed}: {e}") from None
 
 
 def _wait(submitted: list) -> int:
@@ -118,6 +135,13 @@ def _wait(submitted: list) -> int:
                 continue
             result = s.job.result()
             print(f"{s.spec.name} seed {s.spec.seed}: {result}")
+            if result not in ("finished", "already_finished"):
+                why = {
+                    "stopped": "pre-empted or terminated; a checkpoint was written (make status)",
+                    "busy": "another attempt holds the run folder",
+                }.get(str(result), "")
+                print(f"{s.spec.name} seed {s.spec.seed}: not finished: {result} ({why})", file=sys.stderr)
+                status = 1
         except Exception as e:  # the job's own error, already in its log
             lines = [ln.strip() for ln in str(e).splitlines() if ln.strip()]
             cause = next(
@@ -207,7 +231,6 @@ def cmd_logs(args: argparse.Namespace) -> int:
 
 
 def cmd_cancel(args: argparse.Namespace) -> int:
-    import signal as _signal
 
     from jobs.status import job_info, live_state
 
@@ -219,9 +242,32 @@ def cmd_cancel(args: argparse.Namespace) -> int:
         if info["cluster"] == "slurm":
             subprocess.run(["scancel", str(info["job_id"])], check=False)
         else:  # live_state checked the PID's start time: it is still our job's process
-            os.kill(int(info.get("pid", info["job_id"])), _signal.SIGINT)
+            _cancel_local(run, info)
         print(f"{run.root}: cancelled job {info['job_id']}")
     return 0
+
+
+def _cancel_local(run, info: dict) -> None:
+    """SIGTERM to the attempt's own process, which then writes a checkpoint and ends (its
+    controller then ends too); SIGINT to the controller where that process cannot be found."""
+    import signal as _signal
+
+    from jobs import ledger
+    from jobs.status import process_start_ticks
+
+    controller = int(info.get("pid", info["job_id"]))
+    starts = [r for r in ledger.read(run.ledger) if r.get("event") == "start"]
+    pid = starts[-1].get("pid") if starts else None
+    if isinstance(pid, int) and pid != os.getpid() and process_start_ticks(pid) is not None:
+        try:
+            status = Path(f"/proc/{pid}/status").read_text()
+            parent = int(next(ln.split()[1] for ln in status.splitlines() if ln.startswith("PPid:")))
+        except (OSError, StopIteration, ValueError):
+            parent = -1
+        if parent == controller:
+            os.kill(pid, _signal.SIGTERM)
+            return
+    os.kill(controller, _signal.SIGINT)
 
 
 def main(argv: list[str] | None = None) -> int:

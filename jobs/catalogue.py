@@ -31,7 +31,12 @@ def parse_overrides(text: str | list[str] | None) -> list[str]:
     """``"a.b=1 c.d=x"`` (as the Makefile passes it) or a list -> ``["a.b=1", "c.d=x"]``."""
     if not text:
         return []
-    return shlex.split(text) if isinstance(text, str) else list(text)
+    if not isinstance(text, str):
+        return list(text)
+    try:
+        return shlex.split(text)
+    except ValueError as e:  # an unclosed quote, a trailing backslash
+        raise SpecError(f"OVERRIDES={text!r}: {e} (quote values with spaces: a.b='x y')") from None
 
 
 def load_experiment(name: str, seed: int | None = None, overrides: list[str] | None = None) -> ExperimentSpec:

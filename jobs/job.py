@@ -7,6 +7,7 @@ retry, a manual resubmit) resumes the same way: from the run folder's newest che
 from __future__ import annotations
 
 import datetime
+import json
 import logging
 import os
 import signal
@@ -18,6 +19,7 @@ import traceback
 from typing import Any
 
 import submitit
+from pydantic import BaseModel
 
 from dqn_core import checkpoint as ckpt_io
 from dqn_core.run_folder import RunBusy, RunFolder
@@ -27,6 +29,7 @@ from jobs.spec import ExperimentSpec
 
 log = logging.getLogger("jobs.job")
 
+_RETRY = "retry"  # a local crash within resources.max_failures: the next attempt, in this process
 LOCK_WAIT_S = 120.0  # how long a new attempt waits for one still writing its last checkpoint
 
 
@@ -39,9 +42,21 @@ class RunFailed(RuntimeError):
 
 
 class TrainingJob:
+    """Pickled by submitit and unpickled by every attempt, maybe months and many code changes
+    later: it holds the spec as JSON text, so a field added since reads as its default."""
+
     def __init__(self, spec: ExperimentSpec, runs_root: str) -> None:
-        self.spec = spec
+        self.spec_json = spec.to_json()
         self.runs_root = runs_root
+
+    @property
+    def spec(self) -> ExperimentSpec:
+        return ExperimentSpec.model_validate_json(self.spec_json)
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        if "spec" in state:  # pickled before the spec travelled as JSON: a model object
+            state["spec_json"] = json.dumps(_plain(state.pop("spec")))
+        self.__dict__.update(state)
 
     def __call__(self) -> str:
         _setup_logging()
@@ -56,7 +71,9 @@ class TrainingJob:
             # one attempt per run folder; a requeued attempt may find its predecessor still
             # writing its last checkpoint, so it waits a little before giving up
             with run.exclusive(wait_s=LOCK_WAIT_S):
-                return self._attempt(run, started_s, warned, terminated, forward)
+                while (outcome := self._attempt(run, started_s, warned, terminated, forward)) == _RETRY:
+                    started_s = time.monotonic()
+                return outcome
         except RunBusy as e:
             log.error("not started, nothing touched: %s", e)
             return "busy"
@@ -93,8 +110,11 @@ class TrainingJob:
             # CLUSTER=debug runs in the submitting process: nothing can requeue it
             requeueable = env.activated() and env.cluster != "debug"
             if crashes <= spec.resources.max_failures and requeueable:
+                if env.cluster == "local":  # submitit's local controller reruns a job 6 times at most
+                    log.info("crash %d of %d allowed: retrying", crashes, spec.resources.max_failures)
+                    return _RETRY
                 log.info("crash %d of %d allowed: requeueing", crashes, spec.resources.max_failures)
-                env._requeue(0)  # SLURM: scontrol requeue; local: exit code 144 reruns the job
+                env._requeue(0)  # SLURM: scontrol requeue
                 sys.exit(-1)
             if crashes <= spec.resources.max_failures:  # debug: stop, and say how to go on
                 raise RunFailed(
@@ -118,14 +138,10 @@ class TrainingJob:
             ledger.end_attempt(run.ledger, attempt, "timeout" if timed_out else "preempted", outcome.step)
             timeouts = ledger.summarize(ledger.read(run.ledger)).timeouts_since_submit
             if timed_out and timeouts > spec.resources.max_timeouts:
-                ledger.end_attempt(
-                    run.ledger,
-                    attempt,
-                    "failed",
-                    outcome.step,
-                    f"gave up after {timeouts} timeouts "
-                    f"(resources.max_timeouts={spec.resources.max_timeouts})",
-                )
+                cap = spec.resources.max_timeouts
+                why = f"gave up after {timeouts} timeouts (resources.max_timeouts={cap})"
+                ledger.end_attempt(run.ledger, attempt, "failed", outcome.step, why)
+                raise RunFailed(f"{spec.name} seed {spec.seed} {why}; submit again to go on")
             forward()  # submitit's own handler: checkpoint() -> requeue -> exit
             return "stopped"
         ledger.end_attempt(run.ledger, attempt, outcome.status, outcome.step)
@@ -154,6 +170,18 @@ def _intercept_warning_signal(warned: threading.Event) -> Any:
             original(sig, None)
 
     return forward
+
+
+def _plain(value: Any) -> Any:
+    """A pydantic model unpickled from older code (its ``__dict__`` lacks newer fields) as
+    plain data, which validation then completes with the defaults."""
+    if hasattr(value, "__pydantic_fields_set__") or isinstance(value, BaseModel):
+        return {k: _plain(v) for k, v in value.__dict__.items()}
+    if isinstance(value, dict):
+        return {k: _plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    return value
 
 
 def _checkpoint_on_sigterm(warned: threading.Event, terminated: threading.Event) -> None:

@@ -49,8 +49,14 @@ class _Frozen(BaseModel):
     @classmethod
     def _no_bool_for_number(cls, value: object, info: object) -> object:
         field = cls.model_fields[info.field_name]  # type: ignore[attr-defined]
-        if isinstance(value, bool) and field.annotation in (int, float, int | None, float | None):
-            raise ValueError("expected a number, got a boolean")
+        numeric = field.annotation in (int, float, int | None, float | None)
+        if numeric and isinstance(value, bool | str):
+            raise ValueError(
+                f"expected a number, got {'a boolean' if isinstance(value, bool) else 'a string'}"
+            )
+        listed = isinstance(value, list | tuple) and any(isinstance(v, bool | str) for v in value)
+        if listed and "int" in str(field.annotation):
+            raise ValueError("expected numbers, got a boolean or a string among them")
         if isinstance(value, str) and any(ord(ch) < 32 or ord(ch) == 127 for ch in value):
             raise ValueError("control characters (newlines, tabs, ...) are not allowed")
         return value
@@ -62,9 +68,11 @@ class EnvSpec(_Frozen):
         description="image: 84x84 grey screens, stacked; ram: the 128 console RAM bytes as 1024 "
         "bits; cartpole: CartPole-v1, a small task that proves the learner learns.",
     )
-    noop_max: int = Field(30, ge=0, description="Most no-op actions at a game's start (agent steps).")
-    frame_skip: int = Field(4, ge=1, description="Emulator frames per agent step.")
-    frame_stack: int = Field(4, ge=1, description="Frames stacked per image observation.")
+    noop_max: int = Field(
+        30, ge=0, le=10_000, description="Most no-op actions at a game's start (agent steps)."
+    )
+    frame_skip: int = Field(4, ge=1, le=100, description="Emulator frames per agent step.")
+    frame_stack: int = Field(4, ge=1, le=64, description="Frames stacked per image observation.")
     max_episode_steps: int | None = Field(
         None, gt=0, description="Truncate a training game after this many agent steps (None: never)."
     )

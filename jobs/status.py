@@ -81,7 +81,7 @@ def live_state(info: dict[str, Any] | None) -> str | None:
     job_id = str(info["job_id"])
     if info["cluster"] in ("local", "debug"):
         pid = info.get("pid", job_id)
-        if not str(pid).isdigit():
+        if not (str(pid).isascii() and str(pid).isdigit()):
             return None
         started = process_start_ticks(int(pid))
         if started is None or ("start_ticks" in info and started != info["start_ticks"]):
@@ -100,6 +100,20 @@ def live_state(info: dict[str, Any] | None) -> str | None:
 
 
 def run_status(run: RunFolder) -> RunStatus | None:
+    """One run's line; a run folder whose files hold values of the wrong kind is listed as
+    ``unreadable`` with the reason, never a crash of the whole table."""
+    try:
+        return _run_status(run)
+    except (TypeError, ValueError, KeyError, AttributeError, OSError) as e:
+        seed = run.root.name.removeprefix("seed-")
+        return RunStatus(
+            run.root.parent.name, int(seed) if seed.isascii() and seed.isdigit() else -1, "unreadable",
+            0, 0, None, "-", "-", None, None, None,
+            f"a file of {run.root} holds a value of the wrong kind ({type(e).__name__}: {e})",
+        )  # fmt: skip
+
+
+def _run_status(run: RunFolder) -> RunStatus | None:
     if not run.spec_path.exists():
         return None
     spec = read_json(run.spec_path)

@@ -28,6 +28,7 @@ from jobs.status import process_start_ticks
 
 CLUSTERS = ("auto", "local", "slurm", "debug")
 RESUBMIT_MAY_CHANGE = ("resources", "fault")  # spec sections a resubmit may change
+SUBMITIT_NEVER_REFUSES = 1_000_000  # submitit's timeout countdown; ours is resources.max_timeouts
 
 
 @dataclass(frozen=True)
@@ -53,27 +54,49 @@ def check_run_folder(spec: ExperimentSpec, runs_root: Path) -> tuple[RunFolder, 
     folder whose spec.json differs: one run folder, one spec. Writes nothing."""
     run = RunFolder.of(runs_root, spec.name, spec.seed)
     if run.spec_path.exists():
-        # read through today's model: a field added since, at its default, is no difference
         try:
-            stored = ExperimentSpec.model_validate(json.loads(run.spec_path.read_text()))
+            raw = json.loads(run.spec_path.read_text())
+            if not isinstance(raw, dict):
+                raise ValueError("not a JSON object")
+            # where and how it runs (resources.*, fault.*) may change on a resubmit, the science
+            # not: the stored science is judged with the new resources (a rule added since may
+            # concern them), and read through today's model, where a field added since, at its
+            # default, is no difference
+            raw.update(spec.model_dump(mode="json", include=set(RESUBMIT_MAY_CHANGE)))
+            stored = ExperimentSpec.model_validate(raw)
         except (ValueError, UnicodeDecodeError) as e:  # torn, empty or hand-edited
             raise SpecError(
-                f"{run.spec_path} is unreadable ({' '.join(str(e).split())[:200]}); restore it, or move "
-                "the run folder aside to start afresh"
+                f"{run.spec_path} is unreadable or no longer valid ({' '.join(str(e).split())[:300]}); "
+                "restore it, or move the run folder aside to start afresh"
             ) from None
-        # read through today's model: a field added since, at its default, is no difference;
-        # where and how it runs (resources.*, fault.*) may change on a resubmit, the science not
         existing = stored.model_dump(mode="json", exclude=set(RESUBMIT_MAY_CHANGE))
         wanted = spec.model_dump(mode="json", exclude=set(RESUBMIT_MAY_CHANGE))
         if existing != wanted:
             changed = sorted(_diff(existing, wanted))
+            resume = " ".join(f"{k}={json.dumps(_at(existing, k))}" for k in changed)
             raise SpecError(
-                f"{run.root} already holds a run of a different spec (differs in: {', '.join(changed)}); "
-                "resume it with the same spec, or choose another RUNS or SEED"
+                f"{run.root} already holds a run of a different spec (differs in: "
+                + ", ".join(
+                    f"{k}: stored {json.dumps(_at(existing, k))}, asked {json.dumps(_at(wanted, k))}"
+                    for k in changed
+                )
+                + f"); resume it with the same spec (OVERRIDES='{resume}'), or choose another RUNS or SEED"
             )
     latest = ckpt_io.latest_verified(run.checkpoints, need_replay=False, deep=False)
     finished = latest is not None and latest.step >= spec.schedule.total_steps
+    if finished and latest is not None:  # "finished" only when the final checkpoint is whole
+        try:
+            ckpt_io.verify(latest.path, deep=True)
+        except ckpt_io.CheckpointError as e:
+            print(f"warning: the final checkpoint fails verification ({e}); resuming", file=sys.stderr)
+            finished = False
     return run, finished
+
+
+def _at(tree: dict[str, Any], dotted: str) -> Any:
+    for part in dotted.split("."):
+        tree = tree.get(part) if isinstance(tree, dict) else None  # type: ignore[assignment]
+    return tree
 
 
 def _diff(a: Any, b: Any, prefix: str = "") -> Iterator[str]:
@@ -138,10 +161,14 @@ def make_executor(spec: ExperimentSpec, cluster: str, folder: Path) -> submitit.
     """Map ``spec.resources`` onto submitit's parameters for ``cluster``."""
     r = spec.resources
     executor: submitit.Executor
+    # the job decides timeout or pre-emption and caps timeouts (resources.max_timeouts) itself,
+    # from the ledger: submitit's own countdown must never refuse a requeue first
     if cluster == "local":  # the local executor itself: AutoExecutor hides its timeout options
-        executor = submitit.LocalExecutor(folder=folder, max_num_timeout=r.max_timeouts)
+        executor = submitit.LocalExecutor(folder=folder, max_num_timeout=SUBMITIT_NEVER_REFUSES)
     else:
-        executor = submitit.AutoExecutor(folder=folder, cluster=cluster, slurm_max_num_timeout=r.max_timeouts)
+        executor = submitit.AutoExecutor(
+            folder=folder, cluster=cluster, slurm_max_num_timeout=SUBMITIT_NEVER_REFUSES
+        )
     params: dict[str, Any] = {
         "name": f"{spec.name}",
         "timeout_min": r.time_limit_min,
@@ -205,8 +232,8 @@ def submit(specs: list[ExperimentSpec], runs_root: Path, cluster: str) -> list[S
         created.add(_topmost_missing(logs))
     for spec, run in zip(specs, runs, strict=True):
         run.root.mkdir(parents=True, exist_ok=True)
-        if not run.spec_path.exists() or run.spec_path.read_text() != spec.to_json():
-            atomic_write_text(run.spec_path, spec.to_json())  # new, or new resources.*/fault.*
+        if not run.spec_path.exists():
+            atomic_write_text(run.spec_path, spec.to_json())
     jobs_: list[Any] = []
     detach = _detached_stdio(logs / "controller.log") if cluster == "local" else contextlib.nullcontext()
     try:
@@ -227,6 +254,8 @@ def submit(specs: list[ExperimentSpec], runs_root: Path, cluster: str) -> list[S
         ) from None
     out = []
     for spec, run, job in zip(specs, runs, jobs_, strict=True):
+        if run.spec_path.read_text() != spec.to_json():  # new resources.*/fault.*, or new fields
+            atomic_write_text(run.spec_path, spec.to_json())
         ledger.record_submit(run.ledger, str(job.job_id), cluster)
         info: dict[str, Any] = {"cluster": cluster, "job_id": str(job.job_id), "logs": str(job.paths.stdout)}
         if cluster == "local":  # a PID alone may later name another process

@@ -75,6 +75,23 @@ def test_a_crash_once_recovers_and_is_in_the_ledger(tmp_path):
     assert causes == ["crash", "finished"]
 
 
+def test_local_crash_retries_go_past_submitits_cap_of_six_reruns(tmp_path):
+    """Issue 10 item 7: submitit's local controller reruns a job 6 times whatever
+    resources.max_failures says; local crash retries now run in the job's own process."""
+    runs = tmp_path / "runs"
+    out = make(
+        "submit",
+        "EXP=smoke-ram",
+        "CLUSTER=local",
+        "WAIT=1",
+        f"RUNS={runs}",
+        "OVERRIDES=fault.crash_at_step=50 fault.crash_attempts=7 resources.max_failures=8",
+    )
+    assert out.returncode == 0, out.stdout + out.stderr
+    causes = [r["cause"] for r in ledger(runs / "smoke-ram" / "seed-0") if r["event"] == "end"]
+    assert causes == ["crash"] * 7 + ["finished"]
+
+
 def test_repeated_kill_9_never_leaves_a_bad_checkpoint_and_resume_is_exact(tmp_path):
     overrides = [
         "schedule.total_steps=6000",

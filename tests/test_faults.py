@@ -13,15 +13,14 @@ from tests.conftest import small_spec
 
 
 def ram_spec(**extra: object):
-    return small_spec(
-        "smoke-ram",
-        schedule__total_steps=1_500,
-        schedule__learning_starts=300,
-        checkpoint__dense_every_steps=500,
-        checkpoint__dense_until_steps=1_500,
-        checkpoint__sparse_every_steps=500,
-        **extra,
-    )
+    dotted: dict[str, object] = {
+        "schedule__total_steps": 1_500,
+        "schedule__learning_starts": 300,
+        "checkpoint__dense_every_steps": 500,
+        "checkpoint__dense_until_steps": 1_500,
+        "checkpoint__sparse_every_steps": 500,
+    }
+    return small_spec("smoke-ram", **{**dotted, **extra})
 
 
 def flip_a_bit(path) -> None:
@@ -211,13 +210,15 @@ def test_status_survives_an_empty_file(tmp_path, caplog, name):
         assert f"{name} is unreadable" in caplog.text
 
 
-def test_local_jobs_honour_max_timeouts_and_warning_lead(tmp_path):
-    """Item 7: local jobs took submitit's local defaults (3 timeouts, a warning 30 s early)."""
-    from jobs.submit import make_executor
+def test_local_jobs_honour_warning_lead_and_submitit_never_caps_timeouts_first(tmp_path):
+    """Item 7: local jobs took submitit's local defaults (3 timeouts, a warning 30 s early).
+    The job caps timeouts itself (resources.max_timeouts, from the ledger), so submitit's own
+    countdown, which judges timeouts by another rule, must never refuse first."""
+    from jobs.submit import SUBMITIT_NEVER_REFUSES, make_executor
 
     spec = ram_spec(resources__max_timeouts=17, resources__warning_lead_s=77)
     ex = make_executor(spec, "local", tmp_path / "%j")
-    assert ex.max_num_timeout == 17 and ex.parameters["signal_delay_s"] == 77
+    assert ex.max_num_timeout == SUBMITIT_NEVER_REFUSES and ex.parameters["signal_delay_s"] == 77
 
 
 def test_preemption_is_not_a_timeout_for_short_limits(monkeypatch):
@@ -269,3 +270,66 @@ def test_torch_threads_beyond_the_cores_are_capped_with_a_warning(caplog):
     cores = len(os.sched_getaffinity(0))
     assert threads_for(ram_spec(agent__torch_threads=cores + 63)) == cores
     assert "may use" in caplog.text
+
+
+def test_a_corrupt_final_checkpoint_is_not_finished(tmp_path):
+    """Audit: a bit flip in the last checkpoint still read as "already finished"."""
+    from jobs.submit import check_run_folder
+
+    spec = ram_spec(schedule__total_steps=600, checkpoint__dense_every_steps=300)
+    run = RunFolder.of(tmp_path, spec.name, spec.seed)
+    assert train(spec, run).status == "finished"
+    assert check_run_folder(spec, tmp_path)[1]
+    flip_a_bit(run.checkpoint_dir(600) / "model.pt")
+    assert not check_run_folder(spec, tmp_path)[1]
+    assert train(spec, run).status == "finished"  # resumed from 300 and wrote 600 again
+    assert ck.verify(run.checkpoint_dir(600)).step == 600
+
+
+def test_submit_refuses_while_an_attempt_holds_the_run(tmp_path):
+    """Audit: with the lock held, submit still wrote a submit record and a new job.json."""
+    import subprocess
+    import sys
+
+    from tests.helpers import ROOT
+
+    spec = ram_spec()
+    run = RunFolder.of(tmp_path / "runs", spec.name, spec.seed)
+    holder = subprocess.Popen(
+        [
+            sys.executable,
+            "-c",
+            "import time; from pathlib import Path; from dqn_core.run_folder import RunFolder\n"
+            f"with RunFolder(Path({str(run.root)!r})).exclusive():\n"
+            "    print('held', flush=True); time.sleep(60)",
+        ],
+        stdout=subprocess.PIPE,
+        text=True,
+        cwd=ROOT,
+    )
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        before = sorted(p.name for p in run.root.rglob("*"))
+        out = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "jobs",
+                "submit",
+                "--exp",
+                "smoke-ram",
+                "--cluster",
+                "local",
+                "--runs",
+                str(tmp_path / "runs"),
+            ],
+            capture_output=True,
+            text=True,
+            cwd=ROOT,
+            timeout=120,
+        )
+        assert out.returncode == 2 and "in use by another attempt" in out.stderr, out.stderr
+        assert sorted(p.name for p in run.root.rglob("*")) == before
+    finally:
+        holder.kill()
+        holder.wait()

@@ -49,7 +49,7 @@ def test_overrides_are_validated_like_the_file_and_seed_applies():
             "schedule.learning_starts (200) must be at most",
         ),
         (["env.observation=rgb"], "env.observation: Input should be 'image', 'ram' or 'cartpole'"),
-        (["schedule.train_every=often"], "schedule.train_every: Input should be a valid integer"),
+        (["schedule.train_every=often"], "schedule.train_every: expected a number, got a string"),
         (["capacity"], "is not of the form dotted.path=value"),
     ],
 )
@@ -108,6 +108,10 @@ def _submit(tmp_path: Path, *args: str) -> subprocess.CompletedProcess:
         ],
         ["--exp", "image-1m-buffer", "--overrides", "replay.capacity=10000000 resources.mem_gb=16"],
         ["--exp", "smoke-ram", "--overrides", "'replay.capacity=\"3000'"],
+        ["--exp", "smoke-ram", "--overrides", "it's"],
+        ["--exp", "smoke-ram", "--overrides", "agent.mlp_hidden_sizes=[true,2]"],
+        ["--exp", "smoke-ram", "--overrides", "env.noop_max=100000000000"],
+        ["--exp", "smoke-ram", "--seeds", "0-99999999999"],
     ],
 )
 def test_cli_bad_input_one_message_nonzero_nothing_written(tmp_path, args):
@@ -155,3 +159,62 @@ def test_a_field_added_later_and_resources_may_differ_on_resubmit(tmp_path):
     (run / "spec.json").write_text("")  # torn
     with pytest.raises(SpecError, match=r"spec.json is unreadable"):
         check_run_folder(load_experiment("smoke-ram"), tmp_path)
+
+
+def test_cli_runs_empty_or_unwritable_is_a_message(tmp_path):
+    for runs in ("", "/etc/passwd/sub"):
+        out = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "jobs",
+                "submit",
+                "--runs",
+                runs,
+                "--exp",
+                "smoke-ram",
+                "--cluster",
+                "local",
+            ],
+            capture_output=True,
+            text=True,
+            cwd=ROOT,
+            timeout=120,
+        )
+        assert out.returncode == 2 and out.stderr.startswith("error: RUNS") and "Traceback" not in out.stderr
+
+
+def test_a_stored_spec_is_judged_with_the_new_resources_and_a_refusal_says_how_to_resume(tmp_path):
+    """Audit: an old run whose replay did not fit its mem_gb could not be resumed with more."""
+    from jobs.submit import check_run_folder
+
+    run = tmp_path / "smoke-ram" / "seed-0"
+    run.mkdir(parents=True)
+    old = load_experiment("smoke-ram").model_dump(mode="json")
+    old["replay"]["capacity"], old["resources"]["mem_gb"] = 8_000_000, 1  # valid before the rule
+    (run / "spec.json").write_text(json.dumps(old))
+    bigger = load_experiment("smoke-ram", overrides=["replay.capacity=8000000", "resources.mem_gb=4"])
+    check_run_folder(bigger, tmp_path)
+    with pytest.raises(SpecError) as e:
+        check_run_folder(load_experiment("smoke-ram", overrides=["resources.mem_gb=4"]), tmp_path)
+    assert "stored 8000000, asked 2000" in str(e.value)
+    assert "OVERRIDES='replay.capacity=8000000'" in str(e.value)
+
+
+def test_a_job_pickled_by_older_code_still_runs_with_new_fields_at_their_defaults():
+    """Audit: submitit unpickles the job at every requeue; a spec object pickled before a
+    field existed lacked it and crashed every attempt."""
+    import pickle
+
+    from jobs.job import TrainingJob
+
+    spec = load_experiment("smoke-ram")
+    assert pickle.loads(pickle.dumps(TrainingJob(spec, "runs"))).spec == spec
+    old_spec = spec.model_copy(deep=True)
+    env = dict(old_spec.env.__dict__)
+    del env["stack_padding"]  # as an object of the older class would hold it
+    object.__setattr__(old_spec.env, "__dict__", env)
+    old = TrainingJob.__new__(TrainingJob)
+    old.__dict__.update({"spec": old_spec, "runs_root": "runs"})
+    revived = pickle.loads(pickle.dumps(old))
+    assert revived.spec.env.stack_padding == "zeros" and revived.spec.model_dump() == spec.model_dump()
