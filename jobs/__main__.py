@@ -16,6 +16,7 @@ from jobs.catalogue import SpecError, load_experiment, parse_overrides
 
 EXIT_USAGE = 2
 MAX_SEEDS = 10_000  # one job array
+CANCEL_WAIT_S = 120.0  # for a local attempt to write its checkpoint after SIGTERM
 
 
 def parse_seeds(text: str) -> list[int]:
@@ -251,6 +252,7 @@ def _cancel_local(run, info: dict) -> None:
     """SIGTERM to the attempt's own process, which then writes a checkpoint and ends (its
     controller then ends too); SIGINT to the controller where that process cannot be found."""
     import signal as _signal
+    import time
 
     from jobs import ledger
     from jobs.status import process_start_ticks
@@ -266,7 +268,13 @@ def _cancel_local(run, info: dict) -> None:
             parent = -1
         if parent == controller:
             os.kill(pid, _signal.SIGTERM)
-            return
+            print(f"{run.root}: asked attempt {pid} to checkpoint and stop (SIGTERM); waiting for it")
+            deadline = time.monotonic() + CANCEL_WAIT_S
+            while time.monotonic() < deadline and process_start_ticks(pid) is not None:
+                time.sleep(0.5)
+            if process_start_ticks(pid) is None:
+                return
+            print(f"{run.root}: attempt {pid} still running after {CANCEL_WAIT_S:.0f} s: stopping its job")
     os.kill(controller, _signal.SIGINT)
 
 

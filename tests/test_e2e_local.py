@@ -148,3 +148,20 @@ def test_repeated_kill_9_never_leaves_a_bad_checkpoint_and_resume_is_exact(tmp_p
     causes = [r.get("cause") for r in ledger(run) if r["event"] == "end"]
     starts = [r for r in ledger(run) if r["event"] == "start"]
     assert causes == ["finished"] and len(starts) >= 4  # killed attempts never got to write an end
+
+
+def test_make_cancel_checkpoints_a_local_run_first(tmp_path):
+    """Audit: make cancel sent SIGINT, which killed the attempt mid-interval without a word."""
+    from tests.helpers import wait_for
+
+    runs = tmp_path / "runs"
+    overrides = "OVERRIDES=schedule.total_steps=50000 schedule.log_every_steps=100"
+    assert make("submit", "EXP=smoke-ram", "CLUSTER=local", f"RUNS={runs}", overrides).returncode == 0
+    run = runs / "smoke-ram" / "seed-0"
+    wait_for(lambda: progress_step(run) >= 1_300, 120, "the run to pass step 1,300")
+    out = make("cancel", "EXP=smoke-ram", f"RUNS={runs}")
+    assert out.returncode == 0 and "checkpoint and stop" in out.stdout, out.stdout + out.stderr
+    ends = [r for r in ledger(run) if r["event"] == "end"]
+    assert [(r["cause"], r["error"]) for r in ends] == [("preempted", "SIGTERM")]
+    assert ck.verify(RunFolder(run).checkpoint_dir(ends[0]["step"])).has_replay
+    assert "no live job" in make("cancel", "EXP=smoke-ram", f"RUNS={runs}").stdout
