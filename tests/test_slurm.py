@@ -190,7 +190,8 @@ def test_wait_returns_when_the_job_dies_without_a_result(tmp_path):
     args = ["--runs", str(runs), "--overrides", LONG]
     waiter = subprocess.Popen(cmd + args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     wait_for(lambda: progress_step(run) >= 200, 120, "the job to run")
-    subprocess.run(["scancel", "--signal=KILL", job_id(run)], check=True)  # like an OOM kill
+    attempt_pid = next(r["pid"] for r in ledger(run) if r["event"] == "start")
+    os.kill(attempt_pid, 9)  # as the OOM killer does: no signal handler, no result
     t = time.monotonic()
     _, err = waiter.communicate(timeout=300)
     assert waiter.returncode == 1 and "left the queue without a result" in err, err
