@@ -21,6 +21,7 @@ RESERVED_SBATCH = frozenset(
     {
         "signal",
         "requeue",
+        "no-requeue",
         "time",
         "job-name",
         "output",
@@ -163,8 +164,13 @@ class ResourcesSpec(_Frozen):
         for key, v in value.items():
             if not re.fullmatch(r"[a-z][a-z0-9-]*", key):
                 raise ValueError(f"option {key!r}: expected an sbatch long option name like 'constraint'")
-            if key in RESERVED_SBATCH:
-                raise ValueError(f"option {key!r} is set by the project (or by another resources.* field)")
+            # sbatch takes any unambiguous prefix of a long option ("sig" is --signal)
+            taken = sorted(r for r in RESERVED_SBATCH if r.startswith(key))
+            if taken:
+                raise ValueError(
+                    f"option {key!r} is (or abbreviates) {taken[0]!r}, which the project or another "
+                    "resources.* field sets"
+                )
             if any(ord(ch) < 32 or ord(ch) == 127 for ch in v):
                 raise ValueError(f"option {key!r}: control characters are not allowed in its value")
         return value

@@ -91,6 +91,7 @@ def _submit(tmp_path: Path, *args: str) -> subprocess.CompletedProcess:
         # item 3: no control characters reach an sbatch line; the project's own options stay
         ["--exp", "smoke-ram", "--overrides", """'resources.partition="gpu\necho pwned"'"""],
         ["--exp", "smoke-ram", "--overrides", """'resources.extra_sbatch={signal="B:USR2@1"}'"""],
+        ["--exp", "smoke-ram", "--overrides", """'resources.extra_sbatch={sig="B:USR2@1"}'"""],
         ["--exp", "smoke-ram", "--overrides", """'resources.extra_sbatch={"x\ny"="1"}'"""],
         # item 12: each a message now, not a traceback or a crash later
         ["--exp", "smoke-ram", "--seed", "²"],
