@@ -34,6 +34,8 @@ def parse_seeds(text: str) -> list[int]:
         raise SpecError(f"SEEDS={text!r}: expected a range like 0-4 or a list like 0,2,5") from None
     from jobs.spec import SEED_MAX
 
+    if len(seeds) > MAX_SEEDS:
+        raise SpecError(f"SEEDS={text!r}: {len(seeds)} seeds, more than one job array's {MAX_SEEDS}")
     if not seeds or any(not 0 <= s <= SEED_MAX for s in seeds) or len(set(seeds)) != len(seeds):
         raise SpecError(f"SEEDS={text!r}: expected distinct non-negative seeds, e.g. 0-4 or 0,2,5")
     return seeds
@@ -48,13 +50,16 @@ def parse_seed(text: str) -> int:
     return int(text)
 
 
-def runs_root_of(text: str) -> Path:
-    """``RUNS``: a folder, or a path where one can be made (nothing is created here)."""
+def runs_root_of(text: str, writable: bool = False) -> Path:
+    """``RUNS``: a folder, or (``writable``, for submit) a path where one can be made; nothing
+    is created here."""
     if not text.strip():
         raise SpecError("RUNS is empty: name the run root, e.g. RUNS=runs")
     root = Path(text)
     if root.exists() and not root.is_dir():
         raise SpecError(f"RUNS={text!r} is a file, not a folder")
+    if not writable:
+        return root
     parent = root
     while not parent.exists():
         parent = parent.parent
@@ -75,7 +80,7 @@ def cmd_submit(args: argparse.Namespace) -> int:
         seeds = [None]  # the spec's own seed
     else:
         seeds = [parse_seed(str(args.seed))]
-    runs_root = runs_root_of(args.runs)
+    runs_root = runs_root_of(args.runs, writable=True)
     specs = [load_experiment(args.exp, seed, overrides) for seed in seeds]
     for spec in specs:
         sub.check_cluster_fit(spec, cluster, runs_root)

@@ -19,6 +19,7 @@ import traceback
 from typing import Any
 
 import submitit
+import torch
 from pydantic import BaseModel
 
 from dqn_core import checkpoint as ckpt_io
@@ -71,8 +72,9 @@ class TrainingJob:
             # one attempt per run folder; a requeued attempt may find its predecessor still
             # writing its last checkpoint, so it waits a little before giving up
             with run.exclusive(wait_s=LOCK_WAIT_S):
+                # a retry stays in this process, whose time limit runs on: started_s is kept
                 while (outcome := self._attempt(run, started_s, warned, terminated, forward)) == _RETRY:
-                    started_s = time.monotonic()
+                    pass
                 return outcome
         except RunBusy as e:
             log.error("not started, nothing touched: %s", e)
@@ -110,7 +112,9 @@ class TrainingJob:
             # CLUSTER=debug runs in the submitting process: nothing can requeue it
             requeueable = env.activated() and env.cluster != "debug"
             if crashes <= spec.resources.max_failures and requeueable:
-                if env.cluster == "local":  # submitit's local controller reruns a job 6 times at most
+                # submitit's local controller reruns a job 6 times at most: retry in this process,
+                # unless CUDA was in use (a sticky CUDA error needs a fresh process)
+                if env.cluster == "local" and not torch.cuda.is_initialized():
                     log.info("crash %d of %d allowed: retrying", crashes, spec.resources.max_failures)
                     return _RETRY
                 log.info("crash %d of %d allowed: requeueing", crashes, spec.resources.max_failures)

@@ -151,6 +151,8 @@ def _run_status(run: RunFolder) -> RunStatus | None:
     logs = Path(info["logs"]) if info else None
     log_age = time.time() - logs.stat().st_mtime if logs and logs.exists() else None
     sps = progress.get("steps_per_s")
+    if not isinstance(sps, int | float) or isinstance(sps, bool):
+        sps = None
     eta = (total - step) / sps if sps and state in ("running", "requeued", "pending") else None
     causes = ", ".join(f"{k} {v}" for k, v in sorted(summary.by_cause.items()))
     if summary.lost:

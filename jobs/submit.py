@@ -62,6 +62,7 @@ def check_run_folder(spec: ExperimentSpec, runs_root: Path) -> tuple[RunFolder, 
             # not: the stored science is judged with the new resources (a rule added since may
             # concern them), and read through today's model, where a field added since, at its
             # default, is no difference
+            _refuse_other_science(run, raw, spec)  # first: a changed science is that, not a bad file
             raw.update(spec.model_dump(mode="json", include=set(RESUBMIT_MAY_CHANGE)))
             stored = ExperimentSpec.model_validate(raw)
         except (ValueError, UnicodeDecodeError) as e:  # torn, empty or hand-edited
@@ -69,19 +70,7 @@ def check_run_folder(spec: ExperimentSpec, runs_root: Path) -> tuple[RunFolder, 
                 f"{run.spec_path} is unreadable or no longer valid ({' '.join(str(e).split())[:300]}); "
                 "restore it, or move the run folder aside to start afresh"
             ) from None
-        existing = stored.model_dump(mode="json", exclude=set(RESUBMIT_MAY_CHANGE))
-        wanted = spec.model_dump(mode="json", exclude=set(RESUBMIT_MAY_CHANGE))
-        if existing != wanted:
-            changed = sorted(_diff(existing, wanted))
-            resume = " ".join(f"{k}={json.dumps(_at(existing, k))}" for k in changed)
-            raise SpecError(
-                f"{run.root} already holds a run of a different spec (differs in: "
-                + ", ".join(
-                    f"{k}: stored {json.dumps(_at(existing, k))}, asked {json.dumps(_at(wanted, k))}"
-                    for k in changed
-                )
-                + f"); resume it with the same spec (OVERRIDES='{resume}'), or choose another RUNS or SEED"
-            )
+        _refuse_other_science(run, stored.model_dump(mode="json"), spec)
     latest = ckpt_io.latest_verified(run.checkpoints, need_replay=False, deep=False)
     finished = latest is not None and latest.step >= spec.schedule.total_steps
     if finished and latest is not None:  # "finished" only when the final checkpoint is whole
@@ -93,10 +82,51 @@ def check_run_folder(spec: ExperimentSpec, runs_root: Path) -> tuple[RunFolder, 
     return run, finished
 
 
+def _refuse_other_science(run: RunFolder, stored: dict[str, Any], spec: ExperimentSpec) -> None:
+    """SpecError naming each science field where ``stored`` (a spec as JSON data) differs from
+    ``spec``, and the OVERRIDES that resume the stored run. A field ``stored`` lacks (added to
+    the spec since) is compared at its default by the caller, through the model."""
+    existing = {k: v for k, v in stored.items() if k not in RESUBMIT_MAY_CHANGE}
+    wanted = spec.model_dump(mode="json", exclude=set(RESUBMIT_MAY_CHANGE))
+    changed = sorted(k for k in _diff(existing, wanted) if _at(existing, k) is not _MISSING)
+    if not changed:
+        return
+
+    def text(value: Any) -> str:
+        return "(no such field)" if value is _MISSING else json.dumps(value, separators=(",", ":"))
+
+    # None has no override spelling: such a field resumes at its stored value only by default
+    resume = " ".join(
+        f"{k}={text(_at(existing, k))}"
+        for k in changed
+        if _at(existing, k) is not None and k in _paths(wanted)
+    )
+    raise SpecError(
+        f"{run.root} already holds a run of a different spec (differs in: "
+        + ", ".join(f"{k}: stored {text(_at(existing, k))}, asked {text(_at(wanted, k))}" for k in changed)
+        + f"); resume it with the same spec (OVERRIDES='{resume}'), or choose another RUNS or SEED"
+    )
+
+
+_MISSING = object()
+
+
+def _paths(tree: dict[str, Any], prefix: str = "") -> set[str]:
+    """Every dotted path of a nested dict."""
+    out: set[str] = set()
+    for k, v in tree.items():
+        out |= _paths(v, f"{prefix}{k}.") if isinstance(v, dict) else {f"{prefix}{k}"}
+    return out
+
+
 def _at(tree: dict[str, Any], dotted: str) -> Any:
+    """The value at a dotted path, or ``_MISSING`` where the path does not exist."""
+    node: Any = tree
     for part in dotted.split("."):
-        tree = tree.get(part) if isinstance(tree, dict) else None  # type: ignore[assignment]
-    return tree
+        if not isinstance(node, dict) or part not in node:
+            return _MISSING
+        node = node[part]
+    return node
 
 
 def _diff(a: Any, b: Any, prefix: str = "") -> Iterator[str]:

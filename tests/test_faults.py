@@ -198,7 +198,7 @@ def test_status_survives_an_empty_file(tmp_path, caplog, name):
         run.root.mkdir(parents=True)
         run.spec_path.write_text(spec.model_copy(update={"seed": seed}).to_json())
         run.job_path.write_text('{"cluster": "local", "job_id": "999999999", "logs": "x"}')
-        run.progress.write_text('{"step": 10, "steps_per_s": 5.0}')
+        run.progress.write_text('{"step": 10, "steps_per_s": "fast"}' if seed else '{"step": 10}')
     (RunFolder.of(tmp_path, spec.name, 0).root / name).write_text("")
     statuses = [run_status(r) for r in all_runs(tmp_path)]
     assert [s.seed for s in statuses] == [0, 1]  # every run still listed

@@ -219,3 +219,26 @@ def test_a_job_pickled_by_older_code_still_runs_with_new_fields_at_their_default
     old.__dict__.update({"spec": old_spec, "runs_root": "runs"})
     revived = pickle.loads(pickle.dumps(old))
     assert revived.spec.env.stack_padding == "zeros" and revived.spec.model_dump() == spec.model_dump()
+
+
+def test_changed_science_is_named_before_new_rules_judge_the_stored_spec(tmp_path):
+    """Second audit: a stored replay too big for the new mem_gb read as "spec.json unreadable";
+    lists and None in the stored spec must be named and compared too."""
+    from jobs.submit import check_run_folder
+
+    run = tmp_path / "smoke-ram" / "seed-0"
+    run.mkdir(parents=True)
+    stored = load_experiment(
+        "smoke-ram",
+        overrides=["replay.capacity=600000", "resources.mem_gb=8", "agent.mlp_hidden_sizes=[64,64]"],
+    )
+    (run / "spec.json").write_text(stored.to_json())
+    with pytest.raises(SpecError) as e:
+        check_run_folder(load_experiment("smoke-ram"), tmp_path)
+    message = str(e.value)
+    assert "differs in: agent.mlp_hidden_sizes: stored [64,64]" in message and "replay.capacity" in message
+    assert "OVERRIDES='agent.mlp_hidden_sizes=[64,64] replay.capacity=600000'" in message
+    # None stored, a number asked: a difference, though no override can spell None
+    (run / "spec.json").write_text(load_experiment("smoke-ram").to_json())
+    with pytest.raises(SpecError, match=r"env\.max_episode_steps: stored null, asked 100"):
+        check_run_folder(load_experiment("smoke-ram", overrides=["env.max_episode_steps=100"]), tmp_path)
