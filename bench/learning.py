@@ -102,39 +102,20 @@ def mutant(name: str) -> Iterator[None]:
     if name == "none":
         yield
         return
-    saved_update, saved_sync = agent_mod.DQNAgent.update, agent_mod.DQNAgent.sync_target
+    cls = agent_mod.DQNAgent
+    saved = cls.td_target, cls.td_loss, cls.sync_target
     if name == "no-target-sync":
-        agent_mod.DQNAgent.sync_target = lambda self: None
-    elif name in ("no-terminal-mask", "flipped-sign"):
-
-        def update(self: agent_mod.DQNAgent, batch):  # the real update with one line changed
-            obs, next_obs, actions, rewards, terminated = (
-                self._to_device(a)
-                for a in (batch.obs, batch.next_obs, batch.actions, batch.rewards, batch.terminated)
-            )
-            not_done = torch.ones_like(rewards) if name == "no-terminal-mask" else 1.0 - terminated.float()
-            with self._autocast():
-                with torch.no_grad():
-                    next_q = self.target(next_obs).float().max(dim=1).values
-                q_all = self.online(obs).float()
-            target = rewards + self.gamma * not_done * next_q
-            q = q_all.gather(1, actions[:, None]).squeeze(1)
-            loss = F.smooth_l1_loss(q, target)
-            if name == "flipped-sign":
-                loss = -loss  # gradient ascent on the TD error
-            self.optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(self.online.parameters(), self.max_grad_norm)
-            self.optimizer.step()
-            return agent_mod.UpdateStats(loss=loss.detach(), mean_q=q.detach().mean())
-
-        agent_mod.DQNAgent.update = update
+        cls.sync_target = lambda self: None
+    elif name == "no-terminal-mask":
+        cls.td_target = lambda self, rewards, terminated, next_q: rewards + self.gamma * next_q
+    elif name == "flipped-sign":  # gradient ascent on the TD error
+        cls.td_loss = lambda self, q, target: -F.smooth_l1_loss(q, target)
     else:
         raise ValueError(f"mutant {name!r}: expected one of {', '.join(MUTANTS)}")
     try:
         yield
     finally:
-        agent_mod.DQNAgent.update, agent_mod.DQNAgent.sync_target = saved_update, saved_sync
+        cls.td_target, cls.td_loss, cls.sync_target = saved
 
 
 def main() -> None:

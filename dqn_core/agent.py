@@ -90,19 +90,27 @@ class DQNAgent:
             self._to_device(a)
             for a in (batch.obs, batch.next_obs, batch.actions, batch.rewards, batch.terminated)
         )
-        not_done = 1.0 - terminated.float()
         with self._autocast():
             with torch.no_grad():
                 next_q = self.target(next_obs).float().max(dim=1).values
             q_all = self.online(obs).float()
-        target = rewards + self.gamma * not_done * next_q
+        target = self.td_target(rewards, terminated, next_q)
         q = q_all.gather(1, actions[:, None]).squeeze(1)
-        loss = F.smooth_l1_loss(q, target)
+        loss = self.td_loss(q, target)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         nn.utils.clip_grad_norm_(self.online.parameters(), self.max_grad_norm)
         self.optimizer.step()
         return UpdateStats(loss=loss.detach(), mean_q=q.detach().mean())
+
+    def td_target(
+        self, rewards: torch.Tensor, terminated: torch.Tensor, next_q: torch.Tensor
+    ) -> torch.Tensor:
+        """r + gamma * max_a' Q_target(s', a'), no bootstrap past a terminal (a lost life)."""
+        return rewards + self.gamma * (1.0 - terminated.float()) * next_q
+
+    def td_loss(self, q: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        return F.smooth_l1_loss(q, target)
 
     def sync_target(self) -> None:
         self.target.load_state_dict(self.online.state_dict())
