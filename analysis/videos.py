@@ -4,6 +4,7 @@ frames of an episode are never all in memory. The replayed reward must equal the
 from __future__ import annotations
 
 import logging
+from collections.abc import Generator
 from pathlib import Path
 
 import cv2
@@ -27,24 +28,37 @@ class ReplayMismatch(RuntimeError):
 
 
 def render_episode(spec: ExperimentSpec, protocol: Protocol, row: dict, path: Path, fps: int = 30) -> Path:
+    """Re-play ``row`` and write it to ``path`` as H.264 (yuv420p), the MP4 that browsers,
+    notebooks and repository previews play; ffmpeg comes bundled with imageio-ffmpeg."""
+    import imageio_ffmpeg
+
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".tmp-{path.name}")
-    writer: cv2.VideoWriter | None = None
+    writer: Generator[None, bytes, None] | None = None
 
     def on_frame(rgb: np.ndarray) -> None:
         nonlocal writer
-        if writer is None:
-            h, w = rgb.shape[:2]
-            writer = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w * 2, h * 2))
         big = cv2.resize(rgb, (rgb.shape[1] * 2, rgb.shape[0] * 2), interpolation=cv2.INTER_NEAREST)
-        writer.write(cv2.cvtColor(big, cv2.COLOR_RGB2BGR))
+        if writer is None:
+            h, w = big.shape[:2]
+            writer = imageio_ffmpeg.write_frames(
+                str(tmp),
+                (w, h),
+                fps=fps,
+                codec="libx264",
+                pix_fmt_out="yuv420p",
+                macro_block_size=2,
+                output_params=["-f", "mp4", "-movflags", "+faststart"],
+            )
+            writer.send(None)  # starts ffmpeg
+        writer.send(np.ascontiguousarray(big).tobytes())
 
     actions = np.frombuffer(row["actions"], dtype=np.uint8).tolist()
     try:
         reward = replay_episode(spec, protocol, row["episode_seed"], actions, on_frame=on_frame)
     finally:
         if writer is not None:
-            writer.release()
+            writer.close()  # waits for ffmpeg to finish the file
     if reward != row["reward"]:
         tmp.unlink(missing_ok=True)
         raise ReplayMismatch(f"episode {row['episode']} replayed to {reward}, logged {row['reward']}")

@@ -4,6 +4,7 @@ import shutil
 import threading
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pyarrow.dataset as ds
 import pyarrow.parquet as pq
@@ -165,6 +166,11 @@ def test_compare_reads_only_parquet_and_videos_replay_exactly(runs, tmp_path):
     spec = small_spec("smoke-ram")
     paths = videos_for_checkpoint(tmp_path, spec, 3000, PROTOCOL)  # raises if a replay earns another reward
     assert len(paths) == 2 and all(p.stat().st_size > 1000 for p in paths)
+    for path in paths:  # H.264 (the avc1 sample entry), which browsers play; readable back
+        assert b"avc1" in path.read_bytes()
+        video = cv2.VideoCapture(str(path))
+        ok, frame = video.read()
+        assert ok and frame.shape == (420, 320, 3) and video.get(cv2.CAP_PROP_FRAME_COUNT) > 10
 
 
 def test_summary_statistics_by_hand():
