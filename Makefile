@@ -21,20 +21,22 @@ EPISODES ?= 100
 EXPS ?=
 BY ?= lives
 MAX_EPISODE_STEPS ?=
+PUBLISHED ?= results/published
 PYTEST_ARGS ?=
 
 # User values reach the commands as environment variables ("$$VAR"), never pasted into the
 # shell line: a quote, $ or ; in OVERRIDES is text for the spec parser, not shell syntax.
-export EXP SEED SEEDS OVERRIDES CLUSTER RUNS RESULTS EPISODES EXPS BY MAX_EPISODE_STEPS
+export EXP SEED SEEDS OVERRIDES CLUSTER RUNS RESULTS EPISODES EXPS BY MAX_EPISODE_STEPS PUBLISHED
 WAIT_FLAG := $(if $(filter 1 yes true,$(WAIT)),--wait)
 RUN_ARGS := --runs "$$RUNS" $(if $(EXP),--exp "$$EXP") $(if $(SEED),--seed "$$SEED")
 
-.PHONY: help venv submit status logs cancel test lint slurm-up analyze compare videos bench
+.PHONY: help venv submit status logs cancel test lint slurm-up analyze compare videos publish bench
 
 help:
 	@echo "make submit EXP=<experiment> [SEED=n | SEEDS=0-4] [OVERRIDES='a.b=v ...'] [CLUSTER=auto|local|slurm|debug] [WAIT=1] [RUNS=runs/]"
 	@echo "make status | make logs EXP=.. SEED=.. | make cancel EXP=.. [SEED=..]"
-	@echo "make test | make lint | make slurm-up"
+	@echo "make analyze EXP=.. | make compare EXPS='a b' [BY=lives|steps|hours] | make videos EXP=.. | make publish EXPS='a b'"
+	@echo "make test | make lint | make slurm-up | make bench"
 
 $(VENV)/.installed: pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -76,6 +78,10 @@ compare: venv
 videos: venv
 	@$(PY) -m analysis videos $(RUN_ARGS) --results "$$RESULTS" --episodes "$$EPISODES" \
 		$(if $(MAX_EPISODE_STEPS),--max-episode-steps "$$MAX_EPISODE_STEPS")
+
+publish: venv
+	@$(PY) -m analysis publish --exps "$$EXPS" --runs "$$RUNS" --results "$$RESULTS" --out "$$PUBLISHED" \
+		--episodes "$$EPISODES" $(if $(MAX_EPISODE_STEPS),--max-episode-steps "$$MAX_EPISODE_STEPS")
 
 bench: venv
 	$(PY) -m bench

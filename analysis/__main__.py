@@ -1,4 +1,5 @@
-"""``python -m analysis evaluate|compare|videos`` (the Makefile's analyze, compare, videos).
+"""``python -m analysis evaluate|compare|videos|publish`` (the Makefile's analyze, compare, videos,
+publish).
 
 The only place of the analysis stage that reads argv. User mistakes end in one message and
 exit status 2.
@@ -142,6 +143,25 @@ def cmd_videos(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_publish(args: argparse.Namespace) -> int:
+    from analysis.publish import publish
+
+    experiments = args.exps.split()
+    if not experiments:
+        raise UsageError('EXPS is required, e.g. EXPS="image-50k-buffer ram-50k-buffer"')
+    out = Path(args.out)
+    if out.resolve() == Path(args.results).resolve():
+        raise UsageError(f"PUBLISHED={args.out!r} must differ from RESULTS")
+    try:
+        done = publish(Path(args.runs), Path(args.results), experiments, out, _protocol(args))
+    except LookupError as e:
+        raise UsageError(str(e)) from None
+    for note in done.notes:
+        print(f"note: {note}")
+    print(f"published {len(done.files)} files under {out}")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     parser = argparse.ArgumentParser(prog="python -m analysis", description=__doc__)
@@ -162,6 +182,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--by", default="lives")
     p.add_argument("--results", default="results")
     p.set_defaults(fn=cmd_compare)
+    p = sub.add_parser("publish")
+    p.add_argument("--exps", default="")
+    p.add_argument("--runs", default="runs")
+    p.add_argument("--results", default="results")
+    p.add_argument("--out", default="results/published")
+    p.add_argument("--episodes", default="100")
+    p.add_argument("--max-episode-steps", default="27000")
+    p.set_defaults(fn=cmd_publish)
     args = parser.parse_args(argv)
     try:
         return args.fn(args)

@@ -69,7 +69,8 @@ def learning_curves(summary: pa.Table, experiment: str, out_dir: Path) -> list[P
 
 
 def comparison_curves(summary: pa.Table, experiments: list[str], by: str, out_dir: Path) -> Path:
-    column, label = X_AXES.get(by, X_AXES["steps"])
+    by = by if by in X_AXES else "steps"  # hours: the curves are drawn against steps
+    column, label = X_AXES[by]
     fig, ax = plt.subplots(figsize=(8, 4.5))
     top = 0.0
     for exp in experiments:

@@ -90,15 +90,22 @@ def videos_for_checkpoint(
 
 
 def q_values_for_checkpoint(
-    results_root: Path, spec: ExperimentSpec, step: int, protocol: Protocol, model_state: dict
+    results_root: Path,
+    spec: ExperimentSpec,
+    step: int,
+    protocol: Protocol,
+    model_state: dict,
+    plots_dir: Path | None = None,
 ) -> Path:
-    """Q-values of each action along the checkpoint's best episode (the paper's Figure 4)."""
+    """Q-values of each action along the checkpoint's best episode (the paper's Figure 4),
+    written under ``plots_dir`` (default: RESULTS/plots)."""
     row = best_and_median(results_root, spec, step, protocol)["best"]
     net, _ = load_network(spec, model_state, torch.device("cpu"))
     qs: list[np.ndarray] = []
     actions = np.frombuffer(row["actions"], dtype=np.uint8).tolist()
     replay_episode(spec, protocol, row["episode_seed"], actions, net=net, on_q=qs.append)
-    path = results_root / "plots" / f"q-values-{spec.name}-seed-{spec.seed}-step-{step:010d}.png"
+    name = f"q-values-{spec.name}-seed-{spec.seed}-step-{step:010d}.png"
+    path = (plots_dir or results_root / "plots") / name
     title = (
         f"{spec.name} seed {spec.seed}, step {step}: episode {row['episode']} (reward {row['reward']:.0f})"
     )

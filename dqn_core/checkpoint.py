@@ -151,6 +151,34 @@ def write_checkpoint(
     return Checkpoint(final_dir, step, has_replay, manifest)
 
 
+def export_weights(ckpt: Checkpoint, dest: Path) -> Checkpoint:
+    """Copy a checkpoint's network weights and counters (``model.pt``, ``state.json``) to
+    ``dest`` as a checkpoint of its own, manifest included: enough to evaluate it (``make
+    analyze``) or load it in one's own loop, not to resume training (no optimizer, no replay)."""
+    keep = ("model.pt", "state.json")
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    tmp = dest.parent / f"{_TMP_PREFIX}{dest.name}-{os.getpid()}"
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir()
+    try:
+        for rel in keep:
+            shutil.copyfile(ckpt.path / rel, tmp / rel)
+            with open(tmp / rel, "rb+") as f:
+                os.fsync(f.fileno())
+        files = {rel: ckpt.manifest["files"][rel] for rel in keep}
+        manifest = {"format": FORMAT_VERSION, "step": ckpt.step, "has_replay": False, "files": files}
+        _write_manifest(tmp, manifest)
+        verify(tmp)  # the copies are the bytes the original manifest vouched for
+        if dest.exists():
+            shutil.rmtree(dest)  # an earlier export of this step (never a training checkpoint)
+        os.rename(tmp, dest)
+        _fsync_dir(dest.parent)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return Checkpoint(dest, ckpt.step, False, manifest)
+
+
 def _sha256(path: Path) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as f:

@@ -6,6 +6,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import pyarrow.compute as pc
 import pyarrow.dataset as ds
 import pyarrow.parquet as pq
 import pytest
@@ -16,6 +17,7 @@ from analysis.analyze import analyze
 from analysis.compare import compare
 from analysis.evaluate import evaluate, load_network
 from analysis.protocol import Protocol
+from analysis.publish import publish
 from analysis.videos import videos_for_checkpoint
 from dqn_core import checkpoint as ck
 from dqn_core.run_folder import RunFolder
@@ -201,3 +203,53 @@ def test_a_checkpoint_rewritten_at_its_step_is_evaluated_anew(runs, tmp_path, ca
         zip(summary["checkpoint_step"].to_pylist(), summary["checkpoint_sha256"].to_pylist(), strict=True)
     )
     assert by_step[3000] == by_step[1000]
+
+
+def test_publish_gathers_a_results_root_that_re_evaluates_from_its_own_weights(runs, tmp_path):
+    results, out = tmp_path / "results", tmp_path / "published"
+    analyze(runs, results, "smoke-ram", None, PROTOCOL)
+    done = publish(runs, results, ["smoke-ram"], out, PROTOCOL)
+    assert tables.read(out, "summary").num_rows == 3 and tables.read(out, "episodes").num_rows == 18
+    for name in ("by-lives", "by-steps", "by-hours", "literature"):
+        assert (out / "compare" / f"{name}.md").exists() and (out / "compare" / f"{name}.csv").exists()
+    pngs = {p.name for p in (out / "plots").glob("*.png")}
+    assert {"learning-curve-smoke-ram-by-steps.png", "learning-curve-smoke-ram-by-lives.png"} <= pngs
+    assert any(n.startswith("q-values-smoke-ram-seed-0-step-") for n in pngs)
+    (video,) = (out / "videos").glob("best-smoke-ram-seed-0-step-*.mp4")
+    assert b"avc1" in video.read_bytes() and video in done.files
+    # the newest evaluated weights, byte for byte the ones the summary rows name
+    exported = ck.verify(out / "runs" / "smoke-ram" / "seed-0" / "checkpoints" / "step-0000003000")
+    assert set(exported.manifest["files"]) == {"model.pt", "state.json"}
+    newest = tables.read(out, "summary").filter(pc.equal(pc.field("checkpoint_step"), 3000))
+    assert exported.manifest["files"]["model.pt"]["sha256"] == newest["checkpoint_sha256"][0].as_py()
+    # a reader re-evaluates them: under the same protocol nothing is new; under another, rows come
+    assert analyze(out / "runs", out, "smoke-ram", None, PROTOCOL).evaluated == 0
+    other = Protocol(episodes=2, max_episode_steps=500, parallel_games=2)
+    assert analyze(out / "runs", tmp_path / "again", "smoke-ram", None, other).evaluated == 1
+    with pytest.raises(LookupError, match="run make analyze first"):
+        publish(runs, tmp_path / "empty", ["smoke-ram"], tmp_path / "p2", PROTOCOL)
+
+
+@pytest.mark.parametrize(
+    "argv, expected",
+    [
+        (["evaluate", "--exp", ""], "no runs of EXP=''"),
+        (["evaluate", "--exp", "smoke-ram", "--episodes", "many"], "expected positive integers"),
+        (["compare", "--exps", ""], "EXPS is required"),
+        (["compare", "--exps", "smoke-ram", "--by", "weeks"], "BY='weeks': choose one of"),
+        (["publish", "--exps", ""], "EXPS is required"),
+        (["publish", "--exps", "nope"], "no runs of 'nope'"),
+    ],
+)
+def test_analysis_cli_bad_input_is_one_message_and_exit_2(tmp_path, capsys, argv, expected):
+    from analysis.__main__ import main
+
+    paths = ["--results", str(tmp_path / "res")]
+    if argv[0] != "compare":
+        paths += ["--runs", str(tmp_path / "runs")]
+    if argv[0] == "publish":
+        paths += ["--out", str(tmp_path / "pub")]
+    assert main([*argv, *paths]) == 2
+    err = capsys.readouterr().err
+    assert expected in err and "Traceback" not in err and err.count("\n") == 1
+    assert not (tmp_path / "res").exists() and not (tmp_path / "pub").exists()
