@@ -64,6 +64,7 @@ test: venv
 
 lint: venv
 	$(VENV)/bin/ruff check .
+	$(VENV)/bin/lint-imports
 
 slurm-up:
 	@bash scripts/slurm-up.sh

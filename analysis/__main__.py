@@ -68,10 +68,20 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     if args.cluster not in ("auto", "local", "debug", "slurm"):
         raise UsageError(f"CLUSTER={args.cluster!r} is not one of auto, local, slurm, debug")
     if args.cluster == "slurm":
-        from jobs.submit import submit_analysis
+        from jobs.submit import submit_command
 
-        for job_id, log_path in submit_analysis(sys.argv[1:], runs_root, args.exp, seed, args.wait):
-            print(f"submitted analysis job {job_id}; log: {log_path}")
+        # this same evaluation, run in place on a node, with the first run's resources
+        spec = ExperimentSpec.model_validate(
+            json.loads(runs_of(runs_root, args.exp, seed)[0].spec_path.read_text())
+        )
+        command = [sys.executable, "-m", "analysis", "evaluate", "--exp", args.exp, "--runs", str(runs_root)]
+        command += ["--results", str(results), "--episodes", str(protocol.episodes)]
+        command += ["--max-episode-steps", str(protocol.max_episode_steps), "--cluster", "debug"]
+        if seed is not None:
+            command += ["--seed", str(seed)]
+        log_dir = runs_root / args.exp / "analysis-logs"
+        job_id, log_path = submit_command(command, spec, log_dir, f"analyze-{args.exp}", args.wait)
+        print(f"submitted analysis job {job_id}; log: {log_path}")
         return 0
     report = analyze(runs_root, results, args.exp, seed, protocol)
     summary = tables.read(results, "summary")

@@ -26,10 +26,11 @@ import torch
 
 from dqn_core.agent import DQNAgent
 from dqn_core.envs import BreakoutEnv
+from dqn_core.machine import bf16_native, cpu_info, pick_device
 from dqn_core.networks import NatureCNN, place
 from dqn_core.replay import Batch, ReplayBuffer
 from dqn_core.run_folder import RunFolder
-from dqn_core.trainer import bf16_native, cpu_info, pick_device, train
+from dqn_core.trainer import train
 from jobs.catalogue import load_experiment
 
 RESULTS = Path(__file__).parent / "results.json"

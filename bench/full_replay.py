@@ -36,7 +36,7 @@ def record_games(min_slots: int, seed: int = 0) -> dict[str, np.ndarray]:
     """Whole games of random play, stored slot by slot exactly as the trainer stores them."""
     env = BreakoutEnv("image", seed=seed)
     rng = np.random.default_rng(seed)
-    replay = ReplayBuffer(min_slots + 50_000, env.obs_shape[1:], env.obs_shape[0], env.obs_dtype)
+    replay = ReplayBuffer(min_slots + 50_000, env.frame_shape, env.frame_stack, env.obs_dtype)
     while replay.size < min_slots:
         obs, first = env.reset(), True
         while True:

@@ -27,7 +27,7 @@ from torch.nn import functional as F
 
 from dqn_core import agent as agent_mod
 from dqn_core import checkpoint as ck
-from dqn_core import trainer
+from dqn_core import machine, trainer
 from dqn_core.envs import CartPoleEnv
 from dqn_core.run_folder import RunFolder
 from jobs.catalogue import load_experiment
@@ -128,10 +128,10 @@ def main() -> None:
     from jobs.__main__ import parse_seeds
 
     seeds = parse_seeds(a.seeds)
-    flags = trainer.cpu_flags() & {"amx_bf16", "avx512_bf16", "avx2"}
-    print(f"CPU: {trainer.cpu_info('model name')} ({', '.join(sorted(flags)) or 'no listed flags'})")
+    flags = machine.cpu_flags() & {"amx_bf16", "avx512_bf16", "avx2"}
+    print(f"CPU: {machine.cpu_info('model name')} ({', '.join(sorted(flags)) or 'no listed flags'})")
     # bf16 forced on, as in the learning test, so it is measured even on CPUs without bf16 units
-    trainer.bf16_native = lambda device: True
+    machine.bf16_native = lambda device: True
     with tempfile.TemporaryDirectory() as tmp, mutant(a.mutant):
         for precision in a.precision.split(","):
             scores = study(seeds, precision, Path(tmp), tuple(a.overrides.split()))

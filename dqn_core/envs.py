@@ -41,6 +41,8 @@ class Env(Protocol):
     num_actions: int
     obs_shape: tuple[int, ...]
     obs_dtype: np.dtype
+    frame_shape: tuple[int, ...]  # what the replay stores per step (``newest_frame``)
+    frame_stack: int  # frames per observation (1 where an observation is one frame)
 
     def reset(self, seed: int | None = None) -> np.ndarray: ...
     def step(self, action: int) -> StepResult: ...
@@ -104,10 +106,12 @@ class BreakoutEnv:
             )
             self.frame_stack = frame_stack
             self.obs_shape = (frame_stack, 84, 84)
+            self.frame_shape: tuple[int, ...] = (84, 84)
         else:
             self._pre = None
             self.frame_stack = 1
             self.obs_shape = (128,)
+            self.frame_shape = (128,)
         self.obs_dtype = np.dtype(np.uint8)
         self._stack = np.zeros(self.obs_shape, dtype=np.uint8)
         self._lives = 0
@@ -228,6 +232,8 @@ class CartPoleEnv:
         self.max_episode_steps = max_episode_steps or 500
         self.num_actions = 2
         self.obs_shape = (4,)
+        self.frame_shape = (4,)
+        self.frame_stack = 1
         self.obs_dtype = np.dtype(np.float32)
         self._episode_steps = 0
 

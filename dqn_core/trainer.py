@@ -6,7 +6,6 @@ sync, log, checkpoint. The trainer alone owns the run folder's checkpoints and m
 
 from __future__ import annotations
 
-import ctypes
 import json
 import logging
 import os
@@ -15,7 +14,6 @@ import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
@@ -24,16 +22,15 @@ import torch
 from dqn_core import checkpoint as ckpt_io
 from dqn_core.agent import DQNAgent
 from dqn_core.envs import BreakoutEnv, CartPoleEnv, make_env
+from dqn_core.machine import keep_freed_memory, pick_device, precision_for, usable_threads
 from dqn_core.metrics import MetricsLog, atomic_write_text, format_duration
 from dqn_core.networks import build_q_network
 from dqn_core.replay import ReplayBuffer
 from dqn_core.run_folder import RunFolder
 from dqn_core.schedules import epsilon_at, is_checkpoint_step
-from jobs.spec import ExperimentSpec
+from dqn_core.spec import TrainingSpec
 
 log = logging.getLogger(__name__)
-
-_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3  # mallopt parameters, from glibc's malloc.h
 
 
 @dataclass(frozen=True)
@@ -68,85 +65,14 @@ class Pieces:
     rng: np.random.Generator
 
 
-def pick_device(choice: str) -> torch.device:
-    if choice == "cuda" or (choice == "auto" and torch.cuda.is_available()):
-        return torch.device("cuda")
-    return torch.device("cpu")
-
-
-def cpu_info(field: str) -> str:
-    """A field of the first CPU in Linux's /proc/cpuinfo ("" elsewhere or if unreadable)."""
-    try:
-        text = Path("/proc/cpuinfo").read_text(encoding="ascii", errors="replace")
-    except OSError:
-        return ""
-    for line in text.splitlines():
-        if line.startswith(field):
-            return line.split(":", 1)[1].strip()
-    return ""
-
-
-def cpu_flags() -> set[str]:
-    """The CPU feature flags Linux reports (empty elsewhere)."""
-    return set(cpu_info("flags").split())
-
-
-def bf16_native(device: torch.device) -> bool:
-    """Whether bf16 runs on units built for it: bf16 tensor cores on CUDA, AMX or AVX512-BF16
-    on the CPU. Without them oneDNN has no bf16 convolution and torch takes a reference kernel
-    instead: 311 ms per update against 49 ms in fp32 on an AVX2 EPYC (measured here)."""
-    if device.type == "cuda":
-        return torch.cuda.is_bf16_supported()
-    return bool(cpu_flags() & {"amx_bf16", "avx512_bf16"})
-
-
-def precision_for(requested: Literal["fp32", "bf16"], device: torch.device) -> Literal["fp32", "bf16"]:
-    """``agent.precision``, or fp32 with a warning where bf16 would be slower than fp32."""
-    if requested == "bf16" and not bf16_native(device):
-        where = (
-            torch.cuda.get_device_name(device)
-            if device.type == "cuda"
-            else "this CPU (no AMX or AVX512-BF16)"
-        )
-        log.warning(
-            "agent.precision=bf16, but %s has no bf16 units: the update runs in fp32, faster here", where
-        )
-        return "fp32"
-    return requested
-
-
-def threads_for(spec: ExperimentSpec) -> int:
-    """``agent.torch_threads``, else the job's CPUs, capped by the cores this process may use:
-    more threads than cores spin against each other in every reduction (many times slower)."""
-    usable = len(os.sched_getaffinity(0))
-    wanted = spec.agent.torch_threads or spec.resources.cpus
-    if spec.agent.torch_threads and wanted > usable:
-        log.warning(
-            "agent.torch_threads=%d, but this process may use %d cores: using %d", wanted, usable, usable
-        )
-    return max(1, min(wanted, usable))
-
-
-def keep_freed_memory() -> None:
-    """Ask glibc to keep freed memory for reuse instead of handing it back to the OS: each
-    update allocates ~10 MB of activations and gradients, and without this every update pays
-    ~2,500 page faults (~20% of an update here, make bench). Allocations above 32 MB (the
-    replay) are still mapped and released on their own. A no-op where libc is not glibc."""
-    if not sys.platform.startswith("linux"):
-        return
-    try:
-        libc = ctypes.CDLL("libc.so.6")
-        libc.mallopt(_M_MMAP_THRESHOLD, 32 << 20)  # glibc's largest
-        libc.mallopt(_M_TRIM_THRESHOLD, 1 << 30)
-    except (OSError, AttributeError):
-        log.debug("mallopt unavailable; page faults per update stay")
-
-
-def configure_torch(spec: ExperimentSpec) -> None:
+def configure_torch(spec: TrainingSpec, threads: int | None) -> None:
     """Seed torch, fix its thread count and choose deterministic kernels before any network
     exists. The thread count is set every time (CPU reductions depend on it), so a resumed
-    attempt computes exactly like the first one on the same kind of machine."""
-    torch.set_num_threads(threads_for(spec))
+    attempt computes exactly like the first one on the same kind of machine. ``threads``: what
+    the job was given (None: ``agent.torch_threads``, else every usable core)."""
+    explicit = spec.agent.torch_threads
+    wanted = explicit or threads or len(os.sched_getaffinity(0))
+    torch.set_num_threads(usable_threads(wanted, explicit is not None))
     keep_freed_memory()
     if spec.agent.deterministic:
         os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
@@ -157,11 +83,11 @@ def configure_torch(spec: ExperimentSpec) -> None:
     torch.manual_seed(spec.seed)
 
 
-def build_network(spec: ExperimentSpec, num_actions: int, obs_shape: tuple[int, ...]) -> torch.nn.Module:
+def build_network(spec: TrainingSpec, num_actions: int, obs_shape: tuple[int, ...]) -> torch.nn.Module:
     return build_q_network(spec.env.observation, num_actions, obs_shape, spec.agent.mlp_hidden_sizes)
 
 
-def build(spec: ExperimentSpec, device: torch.device) -> Pieces:
+def build(spec: TrainingSpec, device: torch.device) -> Pieces:
     """The composition root: env, networks, agent, replay and the run's RNG."""
     e = spec.env
     env = make_env(
@@ -187,34 +113,36 @@ def build(spec: ExperimentSpec, device: torch.device) -> Pieces:
         device,
         precision_for(a.precision, device),
     )
-    stack = env.obs_shape[0] if e.observation == "image" else 1
-    frame_shape = env.obs_shape[1:] if e.observation == "image" else env.obs_shape
-    replay = ReplayBuffer(spec.replay.capacity, frame_shape, stack, env.obs_dtype, e.stack_padding)
+    replay = ReplayBuffer(
+        spec.replay.capacity, env.frame_shape, env.frame_stack, env.obs_dtype, e.stack_padding
+    )
     rng = np.random.default_rng([spec.seed, 0xD9])
     return Pieces(env, agent, replay, rng)
 
 
 def train(
-    spec: ExperimentSpec,
+    spec: TrainingSpec,
     run: RunFolder,
     should_stop: Callable[[int], bool] = lambda step: False,
     progress_bar: bool | None = None,
+    threads: int | None = None,
 ) -> TrainOutcome:
     """Train ``spec`` in ``run`` until ``schedule.total_steps`` or until ``should_stop(step)``
     turns true after a step (then a full checkpoint is written first). Resumes from the newest
     verified checkpoint that holds a replay. Holds the run folder's lock throughout (raises
-    :class:`RunBusy` if another attempt has it)."""
+    :class:`RunBusy` if another attempt has it). ``threads``: the CPU cores the job was given."""
     with run.exclusive():
-        return _train(spec, run, should_stop, progress_bar)
+        return _train(spec, run, should_stop, progress_bar, threads)
 
 
 def _train(
-    spec: ExperimentSpec,
+    spec: TrainingSpec,
     run: RunFolder,
     should_stop: Callable[[int], bool],
     progress_bar: bool | None,
+    threads: int | None,
 ) -> TrainOutcome:
-    configure_torch(spec)
+    configure_torch(spec, threads)
     device = pick_device(spec.agent.device)
     sch, ck = spec.schedule, spec.checkpoint
     run.checkpoints.mkdir(parents=True, exist_ok=True)
@@ -250,7 +178,7 @@ def _train(
         )
     else:
         c, obs = Counters(), env.reset()
-        log.info("starting %s seed %d on %s (%s)", spec.name, spec.seed, device, agent.precision)
+        log.info("starting seed %d in %s on %s (%s)", spec.seed, run.root, device, agent.precision)
 
     metrics = MetricsLog(run.metrics_jsonl, run.tensorboard, resume_step=c.step)
     bar = _progress_bar(progress_bar, c.step, sch.total_steps)
@@ -437,7 +365,7 @@ def _progress_bar(enabled: bool | None, start: int, total: int) -> Any:
     return tqdm(total=total, initial=start, unit="step", dynamic_ncols=True, smoothing=0.05)
 
 
-def _report(bar: Any, spec: ExperimentSpec, c: Counters, row: dict[str, Any], steps_per_s: float) -> None:
+def _report(bar: Any, spec: TrainingSpec, c: Counters, row: dict[str, Any], steps_per_s: float) -> None:
     ret = row.get("game_return_mean100")
     ret_s = f"{ret:.1f}" if ret is not None else "-"
     if bar is not None:

@@ -117,4 +117,5 @@ def _allowed_fields(loc: tuple[Any, ...]) -> list[str]:
         if not (isinstance(annotation, type) and issubclass(annotation, BaseModel)):
             return []
         model = annotation
-    return list(model.model_fields)
+    names = list(model.model_fields)
+    return sorted(names, key=lambda n: n != "name")  # an experiment's name first, as in its file

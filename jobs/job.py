@@ -102,7 +102,7 @@ class TrainingJob:
             return warned.is_set()
 
         try:
-            outcome = train(spec, run, should_stop=should_stop)
+            outcome = train(spec, run, should_stop=should_stop, threads=spec.resources.cpus)
         except Exception as e:
             step = _newest_step(run)
             error = f"{type(e).__name__}: {e}"

@@ -297,29 +297,14 @@ def submit(specs: list[ExperimentSpec], runs_root: Path, cluster: str) -> list[S
     return out
 
 
-def submit_analysis(
-    argv: list[str], runs_root: Path, experiment: str, seed: int | None, wait: bool
-) -> list[tuple[str, str]]:
-    """Run ``python -m analysis <argv>`` as one SLURM job (its resources from the run's spec),
-    so checkpoints are evaluated on the cluster; returns (job id, log path)."""
-    specs = sorted(runs_root.glob(f"{experiment}/seed-*/spec.json"))
-    if seed is not None:
-        specs = [p for p in specs if p.parent.name == f"seed-{seed}"]
-    spec = ExperimentSpec.model_validate(json.loads(specs[0].read_text()))
-    args, skip = [], False
-    for a in argv:
-        if skip:
-            skip = False
-            continue
-        if a == "--cluster":
-            skip = True
-            continue
-        if a != "--wait" and not a.startswith("--cluster="):
-            args.append(a)
-    command = [sys.executable, "-m", "analysis", *args, "--cluster", "debug"]
-    executor = make_executor(spec, "slurm", runs_root / experiment / "analysis-logs" / "%j")
-    executor.update_parameters(name=f"analyze-{experiment}")
+def submit_command(
+    command: list[str], spec: ExperimentSpec, log_dir: Path, name: str, wait: bool
+) -> tuple[str, str]:
+    """Run ``command`` as one SLURM job with ``spec``'s resources (requeued like a training
+    job), logs under ``log_dir``; returns (job id, log path). ``wait``: until it ends."""
+    executor = make_executor(spec, "slurm", log_dir / "%j")
+    executor.update_parameters(name=name)
     job = executor.submit(submitit.helpers.CommandFunction(command, cwd=str(Path.cwd())))
     if wait:
         job.result()
-    return [(str(job.job_id), str(job.paths.stdout))]
+    return str(job.job_id), str(job.paths.stdout)

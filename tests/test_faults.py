@@ -265,10 +265,10 @@ def test_torch_threads_beyond_the_cores_are_capped_with_a_warning(caplog):
     """Item 12: agent.torch_threads beyond the cores oversubscribed them in silence."""
     import os
 
-    from dqn_core.trainer import threads_for
+    from dqn_core.machine import usable_threads
 
     cores = len(os.sched_getaffinity(0))
-    assert threads_for(ram_spec(agent__torch_threads=cores + 63)) == cores
+    assert usable_threads(cores + 63, explicit=True) == cores
     assert "may use" in caplog.text
 
 

@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from bench import learning
-from dqn_core import trainer
+from dqn_core import machine, trainer
 from jobs.catalogue import load_experiment
 
 pytestmark = pytest.mark.slow
@@ -23,7 +23,7 @@ SEEDS = [0, 1, 2]
 def test_dqn_solves_cartpole(tmp_path, monkeypatch, caplog, precision):
     """fp32 is the reference; bf16 is the fast path, which must learn just as well. bf16 is
     forced on, so it is tested on CPUs the trainer would keep in fp32 (an MLP is cheap there)."""
-    monkeypatch.setattr(trainer, "bf16_native", lambda device: True)
+    monkeypatch.setattr(machine, "bf16_native", lambda device: True)
     scores = learning.study(SEEDS, precision, tmp_path)
     assert caplog.text.count(f"({precision})") == len(SEEDS)  # each run said its precision
     spec = load_experiment("cartpole")

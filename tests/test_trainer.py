@@ -5,7 +5,7 @@ import json
 import pytest
 import torch
 
-from dqn_core import trainer
+from dqn_core import machine, trainer
 from dqn_core.run_folder import RunFolder
 from dqn_core.trainer import train
 from tests.conftest import small_spec
@@ -32,7 +32,7 @@ def test_interrupted_and_resumed_equals_uninterrupted(tmp_path, monkeypatch, nam
     """smoke-image takes bf16 where the machine has bf16 units, else fp32; smoke-ram in bf16
     forces autocast on (cheap for an MLP on any CPU), so bf16 resumes are always tested."""
     if name == "smoke-ram" and precision == "bf16":
-        monkeypatch.setattr(trainer, "bf16_native", lambda device: True)
+        monkeypatch.setattr(machine, "bf16_native", lambda device: True)
     spec = small_spec(
         name,
         agent__precision=precision,
@@ -91,7 +91,7 @@ def test_resume_continues_from_the_checkpoint_step_and_a_finished_run_says_so(tm
 def test_bf16_only_on_a_cpu_with_bf16_units(monkeypatch, caplog, flags, expected):
     """Without AMX or AVX512-BF16, torch's bf16 convolution is a reference kernel 6x slower
     than fp32, so the trainer keeps fp32 and says so."""
-    monkeypatch.setattr(trainer, "cpu_flags", lambda: flags)
+    monkeypatch.setattr(machine, "cpu_flags", lambda: flags)
     spec = small_spec("smoke-image")
     assert spec.agent.precision == "bf16"
     caplog.clear()

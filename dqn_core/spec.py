@@ -1,0 +1,158 @@
+"""The training part of an experiment spec: what decides the learning, nothing about where it
+runs. The trainer reads only this; the job layer (``jobs.spec.ExperimentSpec``) adds the name,
+the cluster resources and fault drills on top, with the same dotted paths.
+
+Every field is described with its unit; defaults are the paper's (``shared/PAPER.md``).
+"""
+
+from __future__ import annotations
+
+import json
+from typing import Annotated, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+SEED_MAX = 2**31 - 1  # the Parquet seed column is int32
+
+
+class Frozen(BaseModel):
+    # strict ints and floats: `replay.capacity=true` is an error, not 1; no inf or nan anywhere
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
+
+    @field_validator("*", mode="before")
+    @classmethod
+    def _no_bool_for_number(cls, value: object, info: object) -> object:
+        field = cls.model_fields[info.field_name]  # type: ignore[attr-defined]
+        numeric = field.annotation in (int, float, int | None, float | None)
+        if numeric and isinstance(value, bool | str):
+            raise ValueError(
+                f"expected a number, got {'a boolean' if isinstance(value, bool) else 'a string'}"
+            )
+        listed = isinstance(value, list | tuple) and any(isinstance(v, bool | str) for v in value)
+        if listed and "int" in str(field.annotation):
+            raise ValueError("expected numbers, got a boolean or a string among them")
+        if isinstance(value, str) and any(ord(ch) < 32 or ord(ch) == 127 for ch in value):
+            raise ValueError("control characters (newlines, tabs, ...) are not allowed")
+        return value
+
+
+class EnvSpec(Frozen):
+    observation: Literal["image", "ram", "cartpole"] = Field(
+        "image",
+        description="image: 84x84 grey screens, stacked; ram: the 128 console RAM bytes as 1024 "
+        "bits; cartpole: CartPole-v1, a small task that proves the learner learns.",
+    )
+    noop_max: int = Field(
+        30, ge=0, le=10_000, description="Most no-op actions at a game's start (agent steps)."
+    )
+    frame_skip: int = Field(4, ge=1, le=100, description="Emulator frames per agent step.")
+    frame_stack: int = Field(4, ge=1, le=64, description="Frames stacked per image observation.")
+    max_episode_steps: int | None = Field(
+        None, gt=0, description="Truncate a training game after this many agent steps (None: never)."
+    )
+    stack_padding: Literal["zeros", "repeat"] = Field(
+        "zeros",
+        description="How a game's first image stack is filled: zeros (Dopamine, SB3) or the first "
+        "frame repeated (gym's FrameStack, which the paper used). Evaluation pads as training did.",
+    )
+
+
+class AgentSpec(Frozen):
+    learning_rate: float = Field(1e-3, gt=0, le=1, description="Adam step size (the paper's text: 0.001).")
+    adam_eps: float = Field(1e-7, gt=0, description="Adam epsilon (Keras' default, the paper's code).")
+    gamma: float = Field(0.99, gt=0, le=1, description="Discount per agent step.")
+    max_grad_norm: float = Field(1.0, gt=0, description="Gradient-norm clipping threshold.")
+    epsilon_start: float = Field(0.9, ge=0, le=1, description="Epsilon when the decay begins.")
+    epsilon_end: float = Field(0.1, ge=0, le=1, description="Epsilon after the decay.")
+    epsilon_decay_steps: int = Field(
+        1_000_000, ge=0, description="Agent steps of linear decay after the random phase."
+    )
+    mlp_hidden_sizes: tuple[Annotated[int, Field(ge=1, le=65_536)], ...] = Field(
+        (256, 256, 128), min_length=1, description="Hidden widths of the MLP (RAM and CartPole agents)."
+    )
+    device: Literal["auto", "cpu", "cuda"] = Field("auto", description="auto: CUDA when present.")
+    deterministic: bool = Field(
+        True, description="Deterministic torch kernels, so a resumed run equals an uninterrupted one."
+    )
+    torch_threads: int | None = Field(
+        None, ge=1, description="CPU threads for torch (None: resources.cpus, capped by the usable cores)."
+    )
+    precision: Literal["fp32", "bf16"] = Field(
+        "fp32",
+        description="bf16: the update's forward passes run under bf16 autocast (AMX on recent Xeons, "
+        "tensor cores on CUDA); weights, the Q-value head, Adam, loss and acting stay fp32. Where "
+        "there are no bf16 units the trainer keeps fp32 (bf16 would be 6x slower there) and says so.",
+    )
+
+
+class ReplaySpec(Frozen):
+    capacity: int = Field(50_000, gt=0, description="Transitions held (the paper: 50,000).")
+    batch_size: int = Field(32, gt=0, description="Transitions per update.")
+
+
+class ScheduleSpec(Frozen):
+    total_steps: int = Field(13_500_000, gt=0, description="Agent steps to train for (the paper: 13.5M).")
+    learning_starts: int = Field(
+        50_000, ge=0, description="Agent steps of uniformly random actions before updates begin."
+    )
+    train_every: int = Field(4, gt=0, description="Agent steps between updates.")
+    target_update_every: int = Field(10_000, gt=0, description="Agent steps between target copies.")
+    log_every_steps: int = Field(10_000, gt=0, description="Agent steps between metric lines.")
+
+
+class CheckpointSpec(Frozen):
+    dense_every_steps: int = Field(100_000, gt=0, description="Checkpoint interval early on (agent steps).")
+    dense_until_steps: int = Field(
+        1_000_000, ge=0, description="Where the dense interval ends (agent steps)."
+    )
+    sparse_every_steps: int = Field(
+        500_000, gt=0, description="Checkpoint interval afterwards (agent steps)."
+    )
+    keep_replay_last: int = Field(
+        1, ge=1, description="Newest checkpoints that keep the replay; the others keep weights only."
+    )
+
+
+class TrainingSpec(Frozen):
+    """Seed and the five sections the trainer reads, checked against each other."""
+
+    seed: int = Field(
+        0, ge=0, le=SEED_MAX, description="Seeds the env, exploration, sampling and weights (< 2^31)."
+    )
+    env: EnvSpec = Field(default_factory=EnvSpec)
+    agent: AgentSpec = Field(default_factory=AgentSpec)
+    replay: ReplaySpec = Field(default_factory=ReplaySpec)
+    schedule: ScheduleSpec = Field(default_factory=ScheduleSpec)
+    checkpoint: CheckpointSpec = Field(default_factory=CheckpointSpec)
+
+    def to_json(self) -> str:
+        """The canonical ``spec.json`` text (sorted keys, so equal specs give equal files)."""
+        return json.dumps(self.model_dump(mode="json"), indent=2, sort_keys=True) + "\n"
+
+    @property
+    def frame_stack(self) -> int:
+        """Frames per observation: the image stack, or 1 (RAM bytes, CartPole's state)."""
+        return self.env.frame_stack if self.env.observation == "image" else 1
+
+    @model_validator(mode="after")
+    def _consistent_training(self) -> TrainingSpec:
+        s, r = self.schedule, self.replay
+        if r.batch_size > r.capacity:
+            raise ValueError(
+                f"replay.batch_size ({r.batch_size}) must be at most replay.capacity ({r.capacity})"
+            )
+        if s.learning_starts > s.total_steps:
+            raise ValueError(
+                f"schedule.learning_starts ({s.learning_starts}) must be at most "
+                f"schedule.total_steps ({s.total_steps})"
+            )
+        if s.learning_starts < r.batch_size:
+            raise ValueError(
+                f"schedule.learning_starts ({s.learning_starts}) must be at least "
+                f"replay.batch_size ({r.batch_size}): updates need a batch's worth of transitions"
+            )
+        if self.agent.epsilon_end > self.agent.epsilon_start:
+            raise ValueError("agent.epsilon_end must be at most agent.epsilon_start")
+        if r.capacity < self.frame_stack + 2:  # below this no slot may ever start a transition
+            raise ValueError(f"replay.capacity ({r.capacity}) must be at least {self.frame_stack + 2}")
+        return self
