@@ -55,7 +55,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     from analysis import plots, tables
     from analysis.analyze import analyze, runs_of
     from dqn_core import checkpoint as ck
-    from jobs.spec import ExperimentSpec
+    from jobs.spec import CLUSTERS, ExperimentSpec
 
     runs_root, results = Path(args.runs), Path(args.results)
     protocol = _protocol(args)
@@ -65,8 +65,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
             f"no runs of EXP={args.exp!r}{'' if seed is None else f' SEED={seed}'} under {runs_root}; "
             f"runs there: {_known(runs_root)}"
         )
-    if args.cluster not in ("auto", "local", "debug", "slurm"):
-        raise UsageError(f"CLUSTER={args.cluster!r} is not one of auto, local, slurm, debug")
+    if args.cluster not in CLUSTERS:
+        raise UsageError(f"CLUSTER={args.cluster!r} is not one of {', '.join(CLUSTERS)}")
     if args.cluster == "slurm":
         from jobs.submit import submit_command
 

@@ -13,12 +13,12 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
-import torch
 
 from analysis import tables
 from analysis.evaluate import Episode, evaluate, load_network
 from analysis.protocol import Protocol
 from dqn_core import checkpoint as ck
+from dqn_core.machine import pick_device
 from dqn_core.run_folder import RunFolder
 from jobs.spec import ExperimentSpec
 
@@ -89,7 +89,7 @@ def analyze(
     """Evaluate each verified checkpoint that has no summary row under ``protocol`` yet, on
     ``workers`` processes (default: one per core this process may use; on CUDA, one)."""
     report = AnalyzeReport()
-    device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    device = pick_device("auto")
     workers = workers or len(os.sched_getaffinity(0))
     runs = runs_of(runs_root, experiment, seed)
     if not runs:

@@ -18,28 +18,13 @@ import pyarrow.csv as pacsv
 import pyarrow.parquet as pq
 
 from analysis import tables
-from analysis.protocol import human_normalized
+from analysis.protocol import LITERATURE, human_normalized
 
-LITERATURE = {  # raw Breakout scores (Hessel et al. 2018, Table 2 of the paper)
-    "random": 1.7,
-    "human": 30.5,
-    "DQN": 385.5,
-    "DDQN": 418.5,
-    "Prioritized DQN": 381.5,
-    "Noisy DQN": 459.1,
-    "A3C": 681.9,
-}
 BUDGETS = {
     "steps": ("checkpoint_step", 1.0),
     "lives": ("training_lives", 1.0),
     "hours": ("train_wall_s", 1 / 3600),
 }
-
-
-def _bootstrap_ci(values: np.ndarray, seed: int = 0) -> tuple[float, float]:
-    rng = np.random.default_rng(seed)
-    boot = values[rng.integers(0, values.size, size=(2000, values.size))].mean(axis=1)
-    return float(np.percentile(boot, 2.5)), float(np.percentile(boot, 97.5))
 
 
 def matched_budgets(summary: pa.Table, experiments: list[str], by: str) -> pa.Table:
@@ -70,7 +55,7 @@ def matched_budgets(summary: pa.Table, experiments: list[str], by: str) -> pa.Ta
                 continue
             means = np.array([p["reward_mean"] for p in picks])
             if len(picks) >= 2:
-                lo, hi = _bootstrap_ci(means)
+                lo, hi = tables.bootstrap_mean_ci(means)
                 basis = f"seeds ({len(picks)})"
             else:
                 lo, hi = picks[0]["reward_mean_ci_low"], picks[0]["reward_mean_ci_high"]

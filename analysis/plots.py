@@ -12,9 +12,9 @@ import matplotlib.pyplot as plt
 import numpy as np
 import pyarrow as pa
 
-from analysis.protocol import HUMAN_SCORE, RANDOM_SCORE
+from analysis.protocol import HUMAN_SCORE, LITERATURE, RANDOM_SCORE
 
-DQN_SCORE = 385.5
+DQN_SCORE = LITERATURE["DQN"]
 X_AXES = {"steps": ("checkpoint_step", "agent steps"), "lives": ("training_lives", "training lives")}
 
 

@@ -6,8 +6,18 @@ import hashlib
 import json
 from dataclasses import asdict, dataclass
 
-RANDOM_SCORE = 1.7
-HUMAN_SCORE = 30.5
+# Raw Breakout scores (Hessel et al. 2018, as the paper's Table 2 quotes them)
+LITERATURE = {
+    "random": 1.7,
+    "human": 30.5,
+    "DQN": 385.5,
+    "DDQN": 418.5,
+    "Prioritized DQN": 381.5,
+    "Noisy DQN": 459.1,
+    "A3C": 681.9,
+}
+RANDOM_SCORE = LITERATURE["random"]
+HUMAN_SCORE = LITERATURE["human"]
 
 
 @dataclass(frozen=True)

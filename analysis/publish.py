@@ -22,8 +22,9 @@ from analysis import plots, tables
 from analysis.analyze import runs_of
 from analysis.compare import BUDGETS, compare
 from analysis.protocol import Protocol
-from analysis.videos import ACTION_NAMES, best_and_median, q_values_for_checkpoint, render_episode
+from analysis.videos import best_and_median, q_values_for_checkpoint, render_episode
 from dqn_core import checkpoint as ck
+from dqn_core.envs import ACTION_NAMES
 from dqn_core.run_folder import RunFolder
 from jobs.spec import ExperimentSpec
 

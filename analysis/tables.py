@@ -107,11 +107,20 @@ def write_once(table: pa.Table, path: Path) -> bool:
         tmp.unlink(missing_ok=True)
 
 
+BOOTSTRAP_RESAMPLES = 2000
+
+
+def bootstrap_mean_ci(values: np.ndarray, seed: int = 0) -> tuple[float, float]:
+    """95% percentile-bootstrap CI of the mean (fixed seed: the same values, the same CI)."""
+    rng = np.random.default_rng(seed)
+    boot = values[rng.integers(0, values.size, size=(BOOTSTRAP_RESAMPLES, values.size))].mean(axis=1)
+    return float(np.percentile(boot, 2.5)), float(np.percentile(boot, 97.5))
+
+
 def summarize_rewards(rewards: np.ndarray, truncated: np.ndarray, seed: int = 0) -> dict[str, Any]:
     """Statistics of one checkpoint's episodes; the CI is a 95% bootstrap of the mean."""
     r = np.asarray(rewards, dtype=np.float64)
-    rng = np.random.default_rng(seed)
-    boot = r[rng.integers(0, r.size, size=(2000, r.size))].mean(axis=1)
+    ci_low, ci_high = bootstrap_mean_ci(r, seed)
     q25, q75 = np.percentile(r, [25, 75])
     middle = r[(r >= q25) & (r <= q75)]
     return {
@@ -122,8 +131,8 @@ def summarize_rewards(rewards: np.ndarray, truncated: np.ndarray, seed: int = 0)
         "reward_std": float(r.std(ddof=1)) if r.size > 1 else 0.0,
         "reward_median": float(np.median(r)),
         "reward_iqm": float(middle.mean()),
-        "reward_mean_ci_low": float(np.percentile(boot, 2.5)),
-        "reward_mean_ci_high": float(np.percentile(boot, 97.5)),
+        "reward_mean_ci_low": ci_low,
+        "reward_mean_ci_high": ci_high,
         "n_truncated": int(np.asarray(truncated).sum()),
         "human_normalized_mean": human_normalized(float(r.mean())),
     }

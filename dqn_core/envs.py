@@ -22,6 +22,12 @@ StackPadding = Literal["zeros", "repeat"]
 ALE_FIRE = 1
 IMAGE_ACTIONS = (0, 1, 2, 3)
 RAM_ACTIONS = (0, 2, 3)
+_ALE_ACTION_NAMES = {0: "NOOP", 1: "FIRE", 2: "RIGHT", 3: "LEFT"}
+# The agent's action i by name, per observation kind (plots and videos label actions with it)
+ACTION_NAMES = {
+    "image": tuple(_ALE_ACTION_NAMES[a] for a in IMAGE_ACTIONS),
+    "ram": tuple(_ALE_ACTION_NAMES[a] for a in RAM_ACTIONS),
+}
 
 
 @dataclass(frozen=True)

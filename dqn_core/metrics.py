@@ -70,8 +70,11 @@ class MetricsLog:
             self._tb.close()
 
 
+_UNREADABLE_STEP = 1 << 62  # beyond any step: a resume keeps lines up to its step, so this goes
+
+
 def _step_of(line: str) -> int:
     try:
         return int(json.loads(line)["step"])
     except (ValueError, KeyError, TypeError):
-        return 1 << 62  # a torn last line from a kill: drop it
+        return _UNREADABLE_STEP  # a torn last line from a kill: dropped on resume

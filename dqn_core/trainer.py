@@ -31,6 +31,10 @@ from dqn_core.schedules import epsilon_at, is_checkpoint_step
 from dqn_core.spec import TrainingSpec
 
 log = logging.getLogger(__name__)
+# The run's numpy stream (exploration and replay sampling) is seeded by (seed, this tag): torch
+# and the env take the bare seed, so the tag keeps this stream apart from theirs. Its value is
+# arbitrary but fixed: changing it changes every run.
+ACTING_STREAM = 0xD9
 
 
 @dataclass(frozen=True)
@@ -116,7 +120,7 @@ def build(spec: TrainingSpec, device: torch.device) -> Pieces:
     replay = ReplayBuffer(
         spec.replay.capacity, env.frame_shape, env.frame_stack, env.obs_dtype, e.stack_padding
     )
-    rng = np.random.default_rng([spec.seed, 0xD9])
+    rng = np.random.default_rng([spec.seed, ACTING_STREAM])
     return Pieces(env, agent, replay, rng)
 
 

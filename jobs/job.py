@@ -118,7 +118,7 @@ class TrainingJob:
                     log.info("crash %d of %d allowed: retrying", crashes, spec.resources.max_failures)
                     return _RETRY
                 log.info("crash %d of %d allowed: requeueing", crashes, spec.resources.max_failures)
-                env._requeue(0)  # SLURM: scontrol requeue
+                _requeue_now(env)
                 sys.exit(-1)
             if crashes <= spec.resources.max_failures:  # debug: stop, and say how to go on
                 raise RunFailed(
@@ -156,11 +156,24 @@ class TrainingJob:
         return submitit.helpers.DelayedSubmission(TrainingJob(self.spec, self.runs_root))
 
 
+# Two private submitit calls, used nowhere else (pinned by tests/test_slurm.py: its warning and
+# crash-recovery tests fail if submitit renames them): the signal its sbatch scripts ask SLURM
+# to send before the time limit, and its own "scontrol requeue" of the running job.
+def _warning_signal() -> int:
+    """The signal submitit's sbatch line ``--signal=USR2@lead`` names (USR2 by default)."""
+    return submitit.JobEnvironment._usr_sig()
+
+
+def _requeue_now(env: submitit.JobEnvironment) -> None:
+    """Requeue this SLURM job (``scontrol requeue``) before exiting after a crash."""
+    env._requeue(0)
+
+
 def _intercept_warning_signal(warned: threading.Event) -> Any:
     """Replace submitit's warning-signal handler (which would requeue mid-step) by one that
     asks the trainer to finish its step and write a full checkpoint; returns a function that
     then hands over to submitit's handler."""
-    sig = submitit.JobEnvironment._usr_sig()
+    sig = _warning_signal()
     original = signal.getsignal(sig)
 
     def on_warning(signum: int, frame: Any) -> None:

@@ -26,6 +26,8 @@ from dqn_core.spec import (  # noqa: F401  (the sections, importable from here a
 # under RUNS and RESULTS, and reaches job names and sbatch lines.
 NAME_PATTERN = r"^[a-z0-9][a-z0-9._-]*$"
 NAME_MAX_CHARS = 64
+# Where a job runs (CLUSTER=): auto picks slurm when sbatch is there, else local
+CLUSTERS = ("auto", "local", "slurm", "debug")
 # What the project itself sets in every sbatch script: extra_sbatch may not replace it.
 RESERVED_SBATCH = frozenset(
     {

@@ -23,10 +23,9 @@ from dqn_core.schedules import checkpoint_steps
 from jobs import ledger
 from jobs.catalogue import SpecError
 from jobs.job import TrainingJob
-from jobs.spec import ExperimentSpec
+from jobs.spec import CLUSTERS, ExperimentSpec
 from jobs.status import process_start_ticks
 
-CLUSTERS = ("auto", "local", "slurm", "debug")
 RESUBMIT_MAY_CHANGE = ("resources", "fault")  # spec sections a resubmit may change
 SUBMITIT_NEVER_REFUSES = 1_000_000  # submitit's timeout countdown; ours is resources.max_timeouts
 
