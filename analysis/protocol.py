@@ -35,6 +35,9 @@ class Protocol:
     # a game's first stack is padded (as the run's env.stack_padding says) after the FIRE, as
     # the replay rebuilds it; before 2026-12-14 the pre-FIRE frame was in it: other rewards
     first_stack: str = "padded-after-fire"
+    # the RAM agent's three actions as Breakout plays them; before 2026-12-15 they reached the
+    # emulator as NOOP, UP, RIGHT (no LEFT): RAM rewards from then are not comparable
+    ram_actions: str = "noop-right-left"
 
     @property
     def protocol_id(self) -> str:

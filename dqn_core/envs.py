@@ -18,15 +18,17 @@ Observation = Literal["image", "ram", "cartpole"]
 # SB3) or "repeat", the first frame repeated (gym's FrameStack, which the paper used).
 StackPadding = Literal["zeros", "repeat"]
 
-# Breakout's minimal action set is NOOP, FIRE, RIGHT, LEFT. The RAM agent drops FIRE.
-ALE_FIRE = 1
+# Actions are indices into Breakout's minimal action set, NOOP, FIRE, RIGHT, LEFT (ALE's own
+# ids for these are 0, 1, 3, 4: never pass an index to ``ale.act`` unmapped). The RAM agent
+# drops FIRE.
+MINIMAL_ACTION_NAMES = ("NOOP", "FIRE", "RIGHT", "LEFT")
+FIRE = 1
 IMAGE_ACTIONS = (0, 1, 2, 3)
 RAM_ACTIONS = (0, 2, 3)
-_ALE_ACTION_NAMES = {0: "NOOP", 1: "FIRE", 2: "RIGHT", 3: "LEFT"}
 # The agent's action i by name, per observation kind (plots and videos label actions with it)
 ACTION_NAMES = {
-    "image": tuple(_ALE_ACTION_NAMES[a] for a in IMAGE_ACTIONS),
-    "ram": tuple(_ALE_ACTION_NAMES[a] for a in RAM_ACTIONS),
+    "image": tuple(MINIMAL_ACTION_NAMES[a] for a in IMAGE_ACTIONS),
+    "ram": tuple(MINIMAL_ACTION_NAMES[a] for a in RAM_ACTIONS),
 }
 
 
@@ -100,6 +102,10 @@ class BreakoutEnv:
         )
         self._base.reset(seed=seed)  # loads the ROM and seeds the emulator and the no-op RNG
         self.ale = self._base.ale
+        self._minimal_set = self.ale.getMinimalActionSet()
+        names = tuple(a.name for a in self._minimal_set)
+        if names != MINIMAL_ACTION_NAMES:
+            raise RuntimeError(f"Breakout's minimal action set is {names}, expected {MINIMAL_ACTION_NAMES}")
         if observation == "image":
             self._pre: Any = AtariPreprocessing(
                 self._base,
@@ -136,7 +142,7 @@ class BreakoutEnv:
                 self.ale.act(0)
         self._lives = self.ale.lives()
         self._episode_steps = 0
-        self._raw_step(ALE_FIRE)
+        self._raw_step(FIRE)
         if self._pre is not None:  # the game's first stack: the frame after FIRE, padded
             frame = self._stack[-1].copy()
             self._stack[:] = frame if self.stack_padding == "repeat" else 0
@@ -150,7 +156,7 @@ class BreakoutEnv:
         life_lost = lives < self._lives
         self._lives = lives
         if life_lost and not game_over and self._pre is None:
-            fire_reward, game_over = self._raw_step(ALE_FIRE)
+            fire_reward, game_over = self._raw_step(FIRE)
             reward += fire_reward
         self._episode_steps += 1
         truncated = (
@@ -160,13 +166,15 @@ class BreakoutEnv:
         )
         return StepResult(self._observe(), reward, life_lost or game_over, game_over, truncated)
 
-    def _raw_step(self, ale_action: int) -> tuple[float, bool]:
-        if self._pre is not None:
-            frame, reward, terminated, _, _ = self._pre.step(ale_action)
+    def _raw_step(self, minimal_index: int) -> tuple[float, bool]:
+        """One agent step of the minimal set's action ``minimal_index``; (reward, game over)."""
+        if self._pre is not None:  # AtariEnv maps the index through the minimal set itself
+            frame, reward, terminated, _, _ = self._pre.step(minimal_index)
             self._stack[:-1] = self._stack[1:]
             self._stack[-1] = frame
             return float(reward), bool(terminated)
         reward = 0.0
+        ale_action = self._minimal_set[minimal_index]
         for _ in range(self.frame_skip):
             reward += self.ale.act(ale_action)
             if self.ale.game_over():

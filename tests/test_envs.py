@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from dqn_core.envs import BreakoutEnv, CartPoleEnv, make_env
+from dqn_core.envs import ACTION_NAMES, BreakoutEnv, CartPoleEnv, make_env
 
 
 def rollout(env, actions):
@@ -37,22 +37,45 @@ def test_image_observation_and_actions():
     obs = env.reset()
     assert obs.shape == (4, 84, 84) and obs.dtype == np.uint8
     assert env.num_actions == 4
-    assert env.ale.getAvailableModes is not None
+    # the agent's actions are Breakout's minimal set, in ALE's order, and named so
+    assert [a.name for a in env.ale.getMinimalActionSet()] == list(ACTION_NAMES["image"])
+    assert ACTION_NAMES["image"] == ("NOOP", "FIRE", "RIGHT", "LEFT")
+    assert ACTION_NAMES["ram"] == ("NOOP", "RIGHT", "LEFT")
 
 
 def test_ram_agent_has_no_fire_and_fire_is_pressed_after_each_lost_life():
     env = BreakoutEnv("ram", seed=0)
     obs = env.reset()
     assert obs.shape == (128,) and env.num_actions == 3
-    lives_lost, games, rewards = 0, 0, []
+    lives_lost, games = 0, 0
     for _ in range(3000):  # NOOP only: without the forced FIRE no ball would ever be served again
         r = env.step(0)
-        rewards.append(r.reward)
         lives_lost += r.life_lost
         if r.game_over:
             games += 1
             break
     assert games == 1 and lives_lost == 5  # every life was served and lost
+
+
+PADDLE_X = 72  # the RAM byte that holds the paddle's x position
+
+
+@pytest.mark.parametrize("observation", ["image", "ram"])
+def test_right_and_left_move_the_paddle_both_ways(observation):
+    """The RAM agent once sent its action indices to ``ale.act`` unmapped: ALE's ids 2 and 3
+    are UP and RIGHT, so the agent named RIGHT, LEFT had no LEFT and could never learn."""
+    env = BreakoutEnv(observation, seed=0)
+    env.reset()
+    names = ACTION_NAMES[observation]
+    right, left = names.index("RIGHT"), names.index("LEFT")
+    start = int(env.ale.getRAM()[PADDLE_X])
+    for _ in range(5):
+        env.step(right)
+    after_right = int(env.ale.getRAM()[PADDLE_X])
+    for _ in range(10):
+        env.step(left)
+    after_left = int(env.ale.getRAM()[PADDLE_X])
+    assert after_right > start + 10 and after_left < after_right - 20, (start, after_right, after_left)
 
 
 def test_life_loss_ends_a_training_episode_but_not_the_game():

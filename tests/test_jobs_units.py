@@ -1,0 +1,182 @@
+"""Unit tier (``make test-unit``): the ledger, the status state machine and the sbatch
+parameters, each from hand-built inputs, no training and no cluster."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import pytest
+import submitit
+
+from dqn_core.run_folder import RunFolder
+from jobs import ledger, status
+from jobs.submit import make_executor
+from tests.conftest import small_spec
+
+pytestmark = pytest.mark.unit
+
+
+# -- the ledger ------------------------------------------------------------------------------
+def test_attempts_number_up_and_a_start_without_end_counts_as_killed(tmp_path):
+    path = tmp_path / "attempts.jsonl"
+    ledger.record_submit(path, "11", "slurm")
+    assert ledger.start_attempt(path, "11") == 1
+    assert ledger.start_attempt(path, "11") == 2  # attempt 1 never ended: killed (kill -9, node)
+    ledger.end_attempt(path, 2, "timeout", 500)
+    assert ledger.start_attempt(path, "11") == 3
+    ledger.end_attempt(path, 3, "crash", 700, "RuntimeError: boom")
+    s = ledger.summarize(ledger.read(path))
+    assert (s.attempts, s.lost, s.by_cause) == (3, 1, {"timeout": 1, "crash": 1})
+    assert (s.crashes_since_submit, s.timeouts_since_submit) == (1, 1)
+    assert s.last is not None and s.last["cause"] == "crash" and s.last["step"] == 700
+    start = ledger.read(path)[1]
+    assert {"node", "pid", "code", "time"} <= start.keys() and start["job_id"] == "11"
+
+
+def test_a_new_submission_restarts_the_crash_and_timeout_counts_not_the_totals(tmp_path):
+    path = tmp_path / "attempts.jsonl"
+    ledger.record_submit(path, "1", "local")
+    for n in (1, 2):
+        ledger.start_attempt(path, "1")
+        ledger.end_attempt(path, n, "crash", 10 * n, "x")
+    ledger.record_submit(path, "2", "local")
+    ledger.start_attempt(path, "2")
+    ledger.end_attempt(path, 3, "crash", 30, "x")
+    s = ledger.summarize(ledger.read(path))
+    assert s.crashes == 3 and s.crashes_since_submit == 1 and s.timeouts_since_submit == 0
+
+
+def test_a_torn_line_is_skipped_and_never_swallows_the_next_record(tmp_path, caplog):
+    path = tmp_path / "attempts.jsonl"
+    ledger.start_attempt(path, "7")
+    with open(path, "ab") as f:  # a kill in the middle of an append
+        f.write(b'{"event": "end", "attempt": 1, "cau')
+    assert ledger.start_attempt(path, "7") == 2  # numbered from what is readable
+    records = ledger.read(path)
+    assert [(r["event"], r["attempt"]) for r in records] == [("start", 1), ("start", 2)]
+    assert "torn" in caplog.text
+    assert path.read_bytes().count(b"\n") == 3  # the torn line was ended, not glued onto
+
+
+def test_end_refuses_an_unknown_cause(tmp_path):
+    with pytest.raises(AssertionError):
+        ledger.end_attempt(tmp_path / "a.jsonl", 1, "exploded", 0)
+
+
+# -- the status state machine ----------------------------------------------------------------
+def _run(tmp_path: Path, total_steps: int = 1000) -> RunFolder:
+    spec = small_spec("smoke-ram", schedule__total_steps=total_steps)
+    run = RunFolder.of(tmp_path, spec.name, spec.seed)
+    run.root.mkdir(parents=True)
+    run.spec_path.write_text(spec.to_json())
+    return run
+
+
+def _job(run: RunFolder, **info: object) -> None:
+    logs = str(run.root / "job.log")
+    run.job_path.write_text(json.dumps({"cluster": "local", "job_id": "1", "logs": logs, **info}))
+
+
+def _state(run: RunFolder) -> str:
+    s = status.run_status(run)
+    assert s is not None
+    return s.state
+
+
+def _ticks(pid: int) -> int:
+    ticks = status.process_start_ticks(pid)
+    assert ticks is not None
+    return ticks
+
+
+def test_status_states_from_the_run_folder(tmp_path, monkeypatch):
+    run = _run(tmp_path)
+    assert _state(run) == "not submitted"
+    _job(run, pid=2**22 + 12345)  # no such process
+    assert _state(run) == "lost"  # a job that left no ledger line
+    ledger.start_attempt(run.ledger, "1")
+    ledger.end_attempt(run.ledger, 1, "preempted", 300)
+    assert _state(run) == "stopped"
+    me = os.getpid()
+    _job(run, pid=me, start_ticks=_ticks(me))
+    assert _state(run) == "running"
+    _job(run, pid=me, start_ticks=_ticks(me) + 1)  # the PID now names another process
+    assert _state(run) == "stopped"
+    ledger.start_attempt(run.ledger, "1")
+    ledger.end_attempt(run.ledger, 2, "failed", 300, "gave up after 4 crashes")
+    s = status.run_status(run)
+    assert s is not None and (s.state, s.error) == ("failed", "gave up after 4 crashes")
+    assert s.attempts == "2 (failed 1, preempted 1)"
+
+
+def test_status_requeued_only_for_a_pending_job_whose_last_attempt_ended_interrupted(tmp_path, monkeypatch):
+    run = _run(tmp_path)
+    _job(run, cluster="slurm", job_id="42")
+    monkeypatch.setattr(status, "live_state", lambda info: "PENDING")
+    assert _state(run) == "pending"
+    ledger.start_attempt(run.ledger, "42")
+    ledger.end_attempt(run.ledger, 1, "timeout", 400)
+    assert _state(run) == "requeued"
+    run.progress.write_text(json.dumps({"step": 400, "steps_per_s": 100.0}))
+    s = status.run_status(run)
+    assert s is not None and s.eta_s == pytest.approx(6.0)  # (1000 - 400) / 100
+
+
+def test_status_of_torn_files_is_unreadable_not_a_crash(tmp_path):
+    run = _run(tmp_path)
+    run.spec_path.write_text('{"schedule": ')
+    s = status.run_status(run)
+    assert s is not None and s.state == "unreadable" and "spec" in (s.error or "")
+    run = _run(tmp_path / "b")
+    run.progress.write_text('{"step": "many"}')
+    s = status.run_status(run)
+    assert s is not None and s.state == "unreadable"
+
+
+# -- the sbatch parameters (golden values) ----------------------------------------------------
+def test_make_executor_writes_the_sbatch_lines_the_spec_asks_for(tmp_path):
+    spec = small_spec(
+        "smoke-ram",
+        resources__partition="gpu",
+        resources__account="rl",
+        resources__qos="low",
+        resources__gpus=2,
+        resources__cpus=6,
+        resources__mem_gb=20,
+        resources__time_limit_min=90,
+        resources__warning_lead_s=180,
+        resources__extra_sbatch='{constraint = "a100"}',
+    )
+    executor = make_executor(spec, "slurm", tmp_path / "%j")
+    inner = executor._executor  # the SlurmExecutor behind AutoExecutor
+    assert isinstance(inner, submitit.SlurmExecutor)
+    text = inner._make_submission_file_text("python -c pass", "uid")
+    lines = {ln.strip() for ln in text.splitlines() if ln.startswith("#SBATCH")}
+    for expected in (
+        "#SBATCH --job-name=smoke-ram",
+        "#SBATCH --partition=gpu",
+        "#SBATCH --account=rl",
+        "#SBATCH --qos=low",
+        "#SBATCH --gpus-per-node=2",
+        "#SBATCH --cpus-per-task=6",
+        "#SBATCH --mem=20GB",
+        "#SBATCH --time=90",
+        "#SBATCH --signal=USR2@180",
+        "#SBATCH --requeue",
+        "#SBATCH --constraint=a100",
+        "#SBATCH --nodes=1",
+        "#SBATCH --ntasks-per-node=1",
+    ):
+        assert expected in lines, (expected, sorted(lines))
+
+
+def test_make_executor_local_uses_the_spec_lead_and_never_refuses_a_requeue(tmp_path):
+    from jobs.submit import SUBMITIT_NEVER_REFUSES
+
+    spec = small_spec("smoke-ram", resources__warning_lead_s=45)
+    executor = make_executor(spec, "local", tmp_path)
+    assert isinstance(executor, submitit.LocalExecutor)
+    assert executor.parameters["signal_delay_s"] == 45
+    assert executor.max_num_timeout == SUBMITIT_NEVER_REFUSES
