@@ -38,8 +38,9 @@ class Episode:
 def load_network(spec: ExperimentSpec, model_state: dict[str, Any], device: torch.device) -> tuple[Any, Any]:
     """The checkpoint's online network, in eval mode, and an env to learn its shapes from."""
     probe = make_env(spec.env.observation, 0, spec.env.noop_max, spec.env.frame_skip, spec.env.frame_stack)
+    a = spec.agent
     net = build_q_network(
-        spec.env.observation, probe.num_actions, probe.obs_shape, spec.agent.mlp_hidden_sizes
+        spec.env.observation, probe.num_actions, probe.obs_shape, a.mlp_hidden_sizes, a.dueling
     )
     net.load_state_dict(model_state)
     return place(net, device).eval(), probe

@@ -24,7 +24,8 @@ class UpdateStats:
 
 
 class DQNAgent:
-    """Q-learning with a target network, Huber loss, Adam and gradient-norm clipping."""
+    """Q-learning with a target network, Huber loss, Adam and gradient-norm clipping (and, as
+    the spec asks, Double DQN's target)."""
 
     def __init__(
         self,
@@ -37,8 +38,10 @@ class DQNAgent:
         adam_eps: float,
         device: torch.device,
         precision: Literal["fp32", "bf16"] = "fp32",
+        double: bool = False,
     ) -> None:
         self.device = device
+        self.double = double
         self.precision = precision
         self.online = place(online, device, precision)
         self.target = place(target, device, precision)
@@ -92,7 +95,7 @@ class DQNAgent:
         )
         with self._autocast():
             with torch.no_grad():
-                next_q = self.target(next_obs).float().max(dim=1).values
+                next_q = self.next_value(next_obs)
             q_all = self.online(obs).float()
         target = self.td_target(rewards, terminated, next_q)
         q = q_all.gather(1, actions[:, None]).squeeze(1)
@@ -102,6 +105,15 @@ class DQNAgent:
         nn.utils.clip_grad_norm_(self.online.parameters(), self.max_grad_norm)
         self.optimizer.step()
         return UpdateStats(loss=loss.detach(), mean_q=q.detach().mean())
+
+    def next_value(self, next_obs: torch.Tensor) -> torch.Tensor:
+        """The bootstrap value of each next state: max_a' Q_target(s', a'), or with Double DQN
+        Q_target(s', argmax_a' Q_online(s', a')), the online net choosing, the target valuing."""
+        next_q = self.target(next_obs).float()
+        if not self.double:
+            return next_q.max(dim=1).values
+        choice = self.online(next_obs).float().argmax(dim=1, keepdim=True)
+        return next_q.gather(1, choice).squeeze(1)
 
     def td_target(
         self, rewards: torch.Tensor, terminated: torch.Tensor, next_q: torch.Tensor

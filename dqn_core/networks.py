@@ -20,10 +20,28 @@ def fp32_head(body: nn.Sequential, x: torch.Tensor) -> torch.Tensor:
         return head(x.float())
 
 
+class DuelingHead(nn.Module):
+    """Wang et al. (2016): Q(s, a) = V(s) + A(s, a) - mean_a' A(s, a'). The mean (not the max)
+    makes V and A identifiable and, as the paper found, learns more stably."""
+
+    def __init__(self, in_features: int, num_actions: int) -> None:
+        super().__init__()
+        self.value = nn.Linear(in_features, 1)
+        self.advantage = nn.Linear(in_features, num_actions)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        advantage = self.advantage(x)
+        return self.value(x) + advantage - advantage.mean(dim=1, keepdim=True)
+
+
+def q_head(in_features: int, num_actions: int, dueling: bool) -> nn.Module:
+    return DuelingHead(in_features, num_actions) if dueling else nn.Linear(in_features, num_actions)
+
+
 class NatureCNN(nn.Module):
     """Mnih et al. (2015) / the paper: 3 convs, dense 512, one output per action."""
 
-    def __init__(self, in_channels: int, num_actions: int) -> None:
+    def __init__(self, in_channels: int, num_actions: int, dueling: bool = False) -> None:
         super().__init__()
         self.body = nn.Sequential(
             nn.Conv2d(in_channels, 32, 8, stride=4),
@@ -35,7 +53,7 @@ class NatureCNN(nn.Module):
             nn.Flatten(),
             nn.Linear(64 * 7 * 7, 512),
             nn.ReLU(),
-            nn.Linear(512, num_actions),
+            q_head(512, num_actions, dueling),
         )
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
@@ -47,7 +65,12 @@ class Mlp(nn.Module):
     paper's RAM agent sees the 128 RAM bytes as 1024 bits."""
 
     def __init__(
-        self, in_features: int, hidden_sizes: tuple[int, ...], num_actions: int, unpack_bits: bool
+        self,
+        in_features: int,
+        hidden_sizes: tuple[int, ...],
+        num_actions: int,
+        unpack_bits: bool,
+        dueling: bool = False,
     ) -> None:
         super().__init__()
         self.unpack_bits = unpack_bits
@@ -56,7 +79,7 @@ class Mlp(nn.Module):
         for size in hidden_sizes:
             layers += [nn.Linear(width, size), nn.ReLU()]
             width = size
-        layers.append(nn.Linear(width, num_actions))
+        layers.append(q_head(width, num_actions, dueling))
         self.body = nn.Sequential(*layers)
         self.register_buffer("_shifts", torch.arange(7, -1, -1, dtype=torch.uint8), persistent=False)
 
@@ -76,9 +99,15 @@ def place(net: nn.Module, device: torch.device, precision: str = "fp32") -> nn.M
 
 
 def build_q_network(
-    observation: str, num_actions: int, obs_shape: tuple[int, ...], mlp_hidden_sizes: tuple[int, ...]
+    observation: str,
+    num_actions: int,
+    obs_shape: tuple[int, ...],
+    mlp_hidden_sizes: tuple[int, ...],
+    dueling: bool = False,
 ) -> nn.Module:
-    """The paper's network for an observation kind: Nature CNN for images, MLP otherwise."""
+    """The paper's network for an observation kind: Nature CNN for images, MLP otherwise;
+    ``dueling`` swaps the last layer for a dueling head."""
     if observation == "image":
-        return NatureCNN(obs_shape[0], num_actions)
-    return Mlp(obs_shape[0], tuple(mlp_hidden_sizes), num_actions, unpack_bits=observation == "ram")
+        return NatureCNN(obs_shape[0], num_actions, dueling)
+    ram = observation == "ram"
+    return Mlp(obs_shape[0], tuple(mlp_hidden_sizes), num_actions, unpack_bits=ram, dueling=dueling)

@@ -77,6 +77,16 @@ class AgentSpec(Frozen):
     torch_threads: int | None = Field(
         None, ge=1, description="CPU threads for torch (None: resources.cpus, capped by the usable cores)."
     )
+    double_dqn: bool = Field(
+        False,
+        description="Double DQN (van Hasselt et al. 2016): the TD target takes the online network's "
+        "argmax action and the target network's value of it, against max's overestimation.",
+    )
+    dueling: bool = Field(
+        False,
+        description="Dueling head (Wang et al. 2016): a state value and mean-subtracted advantages "
+        "instead of one linear layer of Q-values.",
+    )
     precision: Literal["fp32", "bf16"] = Field(
         "fp32",
         description="bf16: the update's forward passes run under bf16 autocast (AMX on recent Xeons, "

@@ -88,7 +88,8 @@ def configure_torch(spec: TrainingSpec, threads: int | None) -> None:
 
 
 def build_network(spec: TrainingSpec, num_actions: int, obs_shape: tuple[int, ...]) -> torch.nn.Module:
-    return build_q_network(spec.env.observation, num_actions, obs_shape, spec.agent.mlp_hidden_sizes)
+    a = spec.agent
+    return build_q_network(spec.env.observation, num_actions, obs_shape, a.mlp_hidden_sizes, a.dueling)
 
 
 def build(spec: TrainingSpec, device: torch.device) -> Pieces:
@@ -116,6 +117,7 @@ def build(spec: TrainingSpec, device: torch.device) -> Pieces:
         a.adam_eps,
         device,
         precision_for(a.precision, device),
+        double=a.double_dqn,
     )
     replay = ReplayBuffer(
         spec.replay.capacity, env.frame_shape, env.frame_stack, env.obs_dtype, e.stack_padding

@@ -17,7 +17,7 @@ class TableQ(nn.Module):
         return self.table[obs.long().squeeze(-1)]
 
 
-def make_agent(gamma: float = 0.9) -> DQNAgent:
+def make_agent(gamma: float = 0.9, double: bool = False) -> DQNAgent:
     table = [[0.0, 1.0], [2.0, 5.0], [3.0, -1.0]]
     agent = DQNAgent(
         TableQ(table),
@@ -28,6 +28,7 @@ def make_agent(gamma: float = 0.9) -> DQNAgent:
         max_grad_norm=100.0,
         adam_eps=1e-8,
         device=torch.device("cpu"),
+        double=double,
     )
     with torch.no_grad():  # a target that differs from the online net
         agent.target.table.copy_(torch.tensor([[0.0, 0.0], [10.0, 4.0], [-2.0, 6.0]]))
@@ -52,6 +53,39 @@ def test_td_target_and_huber_loss_on_a_hand_built_batch():
     new = agent.online.table.detach()
     assert new[0, 1] > 1.0 and new[1, 0] > 2.0 and new[2, 1] > -1.0
     assert new[0, 0] == 0.0  # untouched entries stay
+
+
+def test_double_dqn_target_takes_the_online_argmax_and_the_target_value():
+    batch_next = torch.tensor([[1], [2], [0]])
+    # online rows: s1 [2, 5] -> argmax 1, s2 [3, -1] -> argmax 0, s0 [0, 1] -> argmax 1
+    # target rows: s1 [10, 4], s2 [-2, 6], s0 [0, 0]
+    plain = make_agent().next_value(batch_next)
+    double = make_agent(double=True).next_value(batch_next)
+    assert plain.tolist() == [10.0, 6.0, 0.0]  # max of the target's row
+    assert double.tolist() == [4.0, -2.0, 0.0]  # the target's value of the online's choice
+    # and through a whole update: target 1 + 0.9 * 4 = 4.6 for (s0, a1), whose q is 1
+    agent = make_agent(double=True)
+    one = Batch(
+        np.array([[0]]), np.array([1]), np.array([1.0], np.float32), np.array([[1]]), np.array([False])
+    )
+    assert abs(float(agent.update(one).loss) - (3.6 - 0.5)) < 1e-5  # Huber of an error of 3.6
+
+
+def test_dueling_head_is_value_plus_mean_subtracted_advantage():
+    from dqn_core.networks import DuelingHead, build_q_network
+
+    torch.manual_seed(0)
+    head = DuelingHead(8, 4)
+    x = torch.randn(5, 8)
+    q = head(x)
+    value, advantage = head.value(x), head.advantage(x)
+    torch.testing.assert_close(q.mean(dim=1, keepdim=True), value)  # the advantages average to 0
+    torch.testing.assert_close(q - value, advantage - advantage.mean(dim=1, keepdim=True))
+    for observation, shape in (("image", (4, 84, 84)), ("ram", (128,))):
+        net = build_q_network(observation, 3, shape, (16,), dueling=True)
+        assert isinstance(net.body[-1], DuelingHead)  # the Q head, kept out of autocast
+        obs = torch.zeros((2, *shape), dtype=torch.uint8)
+        assert net(obs).shape == (2, 3)
 
 
 def test_sync_target_and_epsilon_greedy():

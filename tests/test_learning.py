@@ -39,3 +39,13 @@ def test_dqn_solves_cartpole(tmp_path, monkeypatch, caplog, precision):
     assert untrained_mean < 100  # it did not start out solved ...
     # ... and the seeds' median best checkpoint solves it (a mean of >= 195 over 20 games)
     assert learning.median_best(scores) >= learning.SOLVED_RETURN, bests
+
+
+@pytest.mark.parametrize("option", ["agent.double_dqn=true", "agent.dueling=true"])
+def test_each_agent_option_solves_cartpole(tmp_path, option):
+    """Each of the paper's next steps, on alone, learns as the plain agent does (fp32, the
+    same seeds, the same bar)."""
+    scores = learning.study(SEEDS, "fp32", tmp_path, (option,))
+    bests = [s.best for s in scores]
+    print(f"{option}: best per seed {bests}")
+    assert learning.median_best(scores) >= learning.SOLVED_RETURN, bests
