@@ -45,7 +45,9 @@ def _seed(args: argparse.Namespace) -> int | None:
 
 
 def _known(runs: Path) -> str:
-    names = sorted({p.parent.parent.name for p in runs.glob("*/seed-*/spec.json")})
+    from dqn_core.run_folder import find_runs
+
+    names = sorted({run.experiment for run in find_runs(runs)})
     return ", ".join(names) or "none"
 
 
@@ -68,6 +70,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     if args.cluster not in CLUSTERS:
         raise UsageError(f"CLUSTER={args.cluster!r} is not one of {', '.join(CLUSTERS)}")
     if args.cluster == "slurm":
+        from dqn_core.run_folder import experiment_logs
         from jobs.submit import submit_command
 
         # this same evaluation, run in place on a node, with the first run's resources
@@ -79,7 +82,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         command += ["--max-episode-steps", str(protocol.max_episode_steps), "--cluster", "debug"]
         if seed is not None:
             command += ["--seed", str(seed)]
-        log_dir = runs_root / args.exp / "analysis-logs"
+        log_dir = experiment_logs(runs_root, args.exp, "analysis")
         job_id, log_path = submit_command(command, spec, log_dir, f"analyze-{args.exp}", args.wait)
         print(f"submitted analysis job {job_id}; log: {log_path}")
         return 0

@@ -19,7 +19,7 @@ from analysis.evaluate import Episode, evaluate, load_network
 from analysis.protocol import Protocol
 from dqn_core import checkpoint as ck
 from dqn_core.machine import pick_device
-from dqn_core.run_folder import RunFolder
+from dqn_core.run_folder import RunFolder, find_runs
 from jobs.spec import ExperimentSpec
 
 log = logging.getLogger(__name__)
@@ -34,10 +34,7 @@ class AnalyzeReport:
 
 
 def runs_of(runs_root: Path, experiment: str, seed: int | None) -> list[RunFolder]:
-    runs = [RunFolder(p.parent) for p in sorted((runs_root / experiment).glob("seed-*/spec.json"))]
-    if seed is not None:
-        runs = [r for r in runs if r.root.name == f"seed-{seed}"]
-    return runs
+    return find_runs(runs_root, experiment, seed)
 
 
 def checkpoint_keys(spec: ExperimentSpec, c: ck.Checkpoint, protocol: Protocol) -> dict[str, object]:

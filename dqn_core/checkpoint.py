@@ -25,6 +25,8 @@ import numpy as np
 import pyarrow as pa
 import torch
 
+from dqn_core.run_folder import CHECKPOINT_PREFIX
+
 log = logging.getLogger(__name__)
 
 MANIFEST = "manifest.json"
@@ -228,7 +230,7 @@ def committed_dirs(checkpoints_dir: Path) -> list[Path]:
     """``step-*`` folders, newest first (committed or not; verify before use)."""
     if not checkpoints_dir.is_dir():
         return []
-    dirs = [p for p in checkpoints_dir.iterdir() if p.is_dir() and p.name.startswith("step-")]
+    dirs = [p for p in checkpoints_dir.iterdir() if p.is_dir() and p.name.startswith(CHECKPOINT_PREFIX)]
     return sorted(dirs, key=lambda p: p.name, reverse=True)
 
 

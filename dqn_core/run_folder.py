@@ -21,6 +21,28 @@ class RunBusy(Exception):
     """Another attempt holds the run folder: two writers would destroy each other's checkpoints."""
 
 
+SEED_PREFIX = "seed-"
+CHECKPOINT_PREFIX = "step-"  # then the step in 10 digits, so names sort as steps do
+
+
+def checkpoint_name(step: int) -> str:
+    return f"{CHECKPOINT_PREFIX}{step:010d}"
+
+
+def find_runs(runs_root: Path | str, experiment: str = "*", seed: int | None = None) -> list[RunFolder]:
+    """The run folders under ``runs_root`` (those with a spec.json), sorted; ``experiment`` may
+    be a glob pattern, ``seed`` narrows to one seed."""
+    pattern = f"{experiment}/{SEED_PREFIX}{'*' if seed is None else seed}/spec.json"
+    return [RunFolder(p.parent) for p in sorted(Path(runs_root).glob(pattern))]
+
+
+def experiment_logs(runs_root: Path | str, experiment: str, kind: str) -> Path:
+    """Logs that belong to an experiment rather than one run: ``array`` (a job array's
+    submitit folder) or ``analysis`` (its SLURM analysis jobs)."""
+    assert kind in ("array", "analysis"), kind
+    return Path(runs_root) / experiment / f"{kind}-logs"
+
+
 @dataclass(frozen=True)
 class RunFolder:
     """``RUNS/<experiment>/seed-<seed>/`` and everything under it."""
@@ -29,7 +51,17 @@ class RunFolder:
 
     @classmethod
     def of(cls, runs_root: Path | str, experiment: str, seed: int) -> RunFolder:
-        return cls(Path(runs_root) / experiment / f"seed-{seed}")
+        return cls(Path(runs_root) / experiment / f"{SEED_PREFIX}{seed}")
+
+    @property
+    def experiment(self) -> str:
+        return self.root.parent.name
+
+    @property
+    def seed(self) -> int | None:
+        """The seed the folder's name says (None if the name is not ``seed-<digits>``)."""
+        text = self.root.name.removeprefix(SEED_PREFIX)
+        return int(text) if text.isascii() and text.isdigit() else None
 
     @property
     def spec_path(self) -> Path:
@@ -40,7 +72,7 @@ class RunFolder:
         return self.root / "checkpoints"
 
     def checkpoint_dir(self, step: int) -> Path:
-        return self.checkpoints / f"step-{step:010d}"
+        return self.checkpoints / checkpoint_name(step)
 
     @property
     def logs(self) -> Path:

@@ -15,7 +15,7 @@ from typing import Any
 
 from dqn_core import checkpoint as ckpt_io
 from dqn_core.metrics import format_duration
-from dqn_core.run_folder import RunFolder
+from dqn_core.run_folder import RunFolder, find_runs
 from jobs import ledger
 
 log = logging.getLogger(__name__)
@@ -105,9 +105,8 @@ def run_status(run: RunFolder) -> RunStatus | None:
     try:
         return _run_status(run)
     except (TypeError, ValueError, KeyError, AttributeError, OSError) as e:
-        seed = run.root.name.removeprefix("seed-")
         return RunStatus(
-            run.root.parent.name, int(seed) if seed.isascii() and seed.isdigit() else -1, "unreadable",
+            run.experiment, -1 if run.seed is None else run.seed, "unreadable",
             0, 0, None, "-", "-", None, None, None,
             f"a file of {run.root} holds a value of the wrong kind ({type(e).__name__}: {e})",
         )  # fmt: skip
@@ -120,9 +119,8 @@ def _run_status(run: RunFolder) -> RunStatus | None:
     try:
         total = int(spec["schedule"]["total_steps"])  # type: ignore[index]
     except (TypeError, KeyError, ValueError):
-        seed = run.root.name.removeprefix("seed-")
         return RunStatus(
-            run.root.parent.name, int(seed) if seed.isdigit() else -1, "unreadable", 0, 0, None, "-", "-",
+            run.experiment, -1 if run.seed is None else run.seed, "unreadable", 0, 0, None, "-", "-",
             None, None, None, f"{run.spec_path} is empty, torn or not a spec",
         )  # fmt: skip
     latest = ckpt_io.latest_verified(run.checkpoints, need_replay=False, deep=False)
@@ -158,7 +156,7 @@ def _run_status(run: RunFolder) -> RunStatus | None:
     if summary.lost:
         causes += (", " if causes else "") + f"killed {summary.lost}"
     return RunStatus(
-        str(spec.get("name", run.root.parent.name)),
+        str(spec.get("name", run.experiment)),
         int(spec.get("seed", -1)),
         state,
         step,
@@ -174,7 +172,7 @@ def _run_status(run: RunFolder) -> RunStatus | None:
 
 
 def all_runs(runs_root: Path) -> list[RunFolder]:
-    return [RunFolder(p.parent) for p in sorted(runs_root.glob("*/seed-*/spec.json"))]
+    return find_runs(runs_root)
 
 
 def format_table(statuses: list[RunStatus]) -> str:

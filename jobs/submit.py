@@ -18,7 +18,7 @@ import submitit
 
 from dqn_core import checkpoint as ckpt_io
 from dqn_core.metrics import atomic_write_text
-from dqn_core.run_folder import RunFolder
+from dqn_core.run_folder import RunFolder, experiment_logs
 from dqn_core.schedules import checkpoint_steps
 from jobs import ledger
 from jobs.catalogue import SpecError
@@ -254,7 +254,7 @@ def submit(specs: list[ExperimentSpec], runs_root: Path, cluster: str) -> list[S
     """Write each run's spec.json, then submit all runs (one job array when several)."""
     runs = [check_run_folder(spec, runs_root)[0] for spec in specs]
     # one submitit folder per submission: a job array shares it
-    logs = runs[0].logs if len(runs) == 1 else runs_root / specs[0].name / "array-logs"
+    logs = runs[0].logs if len(runs) == 1 else experiment_logs(runs_root, specs[0].name, "array")
     executor = make_executor(specs[0], cluster, logs / "%j")
     created = {_topmost_missing(run.root) for run in runs if not run.root.exists()}
     if len(runs) > 1 and not logs.exists():
