@@ -30,13 +30,13 @@ export EXP SEED SEEDS OVERRIDES CLUSTER RUNS RESULTS EPISODES EXPS BY MAX_EPISOD
 WAIT_FLAG := $(if $(filter 1 yes true,$(WAIT)),--wait)
 RUN_ARGS := --runs "$$RUNS" $(if $(EXP),--exp "$$EXP") $(if $(SEED),--seed "$$SEED")
 
-.PHONY: help venv submit status logs cancel test lint slurm-up analyze compare videos publish bench
+.PHONY: help venv submit status logs cancel test test-unit lint slurm-up analyze compare videos publish bench
 
 help:
 	@echo "make submit EXP=<experiment> [SEED=n | SEEDS=0-4] [OVERRIDES='a.b=v ...'] [CLUSTER=auto|local|slurm|debug] [WAIT=1] [RUNS=runs/]"
 	@echo "make status | make logs EXP=.. SEED=.. | make cancel EXP=.. [SEED=..]"
 	@echo "make analyze EXP=.. | make compare EXPS='a b' [BY=lives|steps|hours] | make videos EXP=.. | make publish EXPS='a b'"
-	@echo "make test | make lint | make slurm-up | make bench"
+	@echo "make test | make test-unit (the quick tier) | make lint | make slurm-up | make bench"
 
 $(VENV)/.installed: pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -61,6 +61,9 @@ cancel: venv
 
 test: venv
 	$(PY) -m pytest -q $(PYTEST_ARGS)
+
+test-unit: venv
+	$(PY) -m pytest -q -m unit $(PYTEST_ARGS)
 
 lint: venv
 	$(VENV)/bin/ruff check .

@@ -1,9 +1,12 @@
 import numpy as np
+import pytest
 import torch
 from torch import nn
 
 from dqn_core.agent import DQNAgent
 from dqn_core.replay import Batch
+
+pytestmark = pytest.mark.unit
 
 
 class TableQ(nn.Module):

@@ -6,6 +6,8 @@ import torch
 
 from dqn_core import checkpoint as ck
 
+pytestmark = pytest.mark.unit
+
 
 def write(root, step, replay=True):
     arrays = {"obs": np.arange(10, dtype=np.uint8)}

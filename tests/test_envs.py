@@ -3,6 +3,8 @@ import pytest
 
 from dqn_core.envs import ACTION_NAMES, BreakoutEnv, CartPoleEnv, make_env
 
+pytestmark = pytest.mark.unit
+
 
 def rollout(env, actions):
     out = []

@@ -3,6 +3,8 @@ import pytest
 
 from dqn_core.replay import ReplayBuffer
 
+pytestmark = pytest.mark.unit
+
 
 def fill(rb: ReplayBuffer, games: list[int], start_value: int = 1, truncate_last: bool = False) -> int:
     """Games of the given lengths; frame value = a running counter (so stacks are checkable)."""

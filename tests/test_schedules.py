@@ -2,6 +2,8 @@ import pytest
 
 from dqn_core.schedules import checkpoint_steps, epsilon_at, is_checkpoint_step
 
+pytestmark = pytest.mark.unit
+
 
 def test_epsilon_random_then_linear_then_flat():
     kw = dict(random_steps=50_000, start=0.9, end=0.1, decay_steps=1_000_000)
