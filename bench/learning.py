@@ -107,7 +107,9 @@ def mutant(name: str) -> Iterator[None]:
     if name == "no-target-sync":
         cls.sync_target = lambda self: None
     elif name == "no-terminal-mask":
-        cls.td_target = lambda self, rewards, terminated, next_q: rewards + self.gamma * next_q
+        cls.td_target = lambda self, rewards, terminated, next_q, discounts=None: (
+            rewards + (self.gamma if discounts is None else discounts) * next_q
+        )
     elif name == "flipped-sign":  # gradient ascent on the TD error
         cls.td_loss = lambda self, q, target: -F.smooth_l1_loss(q, target)
     else:

@@ -93,11 +93,12 @@ class DQNAgent:
             self._to_device(a)
             for a in (batch.obs, batch.next_obs, batch.actions, batch.rewards, batch.terminated)
         )
+        discounts = None if batch.discounts is None else self._to_device(batch.discounts)
         with self._autocast():
             with torch.no_grad():
                 next_q = self.next_value(next_obs)
             q_all = self.online(obs).float()
-        target = self.td_target(rewards, terminated, next_q)
+        target = self.td_target(rewards, terminated, next_q, discounts)
         q = q_all.gather(1, actions[:, None]).squeeze(1)
         loss = self.td_loss(q, target)
         self.optimizer.zero_grad(set_to_none=True)
@@ -116,10 +117,16 @@ class DQNAgent:
         return next_q.gather(1, choice).squeeze(1)
 
     def td_target(
-        self, rewards: torch.Tensor, terminated: torch.Tensor, next_q: torch.Tensor
+        self,
+        rewards: torch.Tensor,
+        terminated: torch.Tensor,
+        next_q: torch.Tensor,
+        discounts: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """r + gamma * max_a' Q_target(s', a'), no bootstrap past a terminal (a lost life)."""
-        return rewards + self.gamma * (1.0 - terminated.float()) * next_q
+        """r + gamma * max_a' Q_target(s', a'), no bootstrap past a terminal (a lost life);
+        with n-step returns r is the discounted sum and ``discounts`` holds gamma^k."""
+        discount = self.gamma if discounts is None else discounts
+        return rewards + discount * (1.0 - terminated.float()) * next_q
 
     def td_loss(self, q: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
         return F.smooth_l1_loss(q, target)

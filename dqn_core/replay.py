@@ -7,6 +7,11 @@ for slot ``i`` is frames ``i-S+1 .. i`` with every frame from before the newest 
 zeroed (``padding="zeros"``) or replaced by the game's first frame (``"repeat"``), as the env
 padded it when the agent acted, so no frame of an earlier game leaks in. ``terminated`` (a lost
 life or the game's end) and ``truncated`` are kept apart.
+
+With ``n_step`` > 1 a sampled transition carries the discounted sum of up to n rewards and the
+observation n steps on, computed when sampled from the stored slots (no queue to checkpoint):
+the sum stops at a terminal (no bootstrap) or at a truncation (bootstrap from the frame after
+it, one step sooner), and ``discounts`` holds gamma^k for the k steps actually summed.
 """
 
 from __future__ import annotations
@@ -28,6 +33,8 @@ class Batch:
     rewards: np.ndarray
     next_obs: np.ndarray
     terminated: np.ndarray
+    # gamma^k, k the steps between obs and next_obs (None: one step, the agent's own gamma)
+    discounts: np.ndarray | None = None
 
 
 class ReplayBuffer:
@@ -40,10 +47,14 @@ class ReplayBuffer:
         stack: int,
         dtype: np.dtype,
         padding: Literal["zeros", "repeat"] = "zeros",
+        n_step: int = 1,
+        gamma: float = 0.99,
     ) -> None:
-        if capacity <= stack:
-            raise ValueError(f"capacity must exceed the stack size {stack}, got {capacity}")
+        if capacity < stack + n_step:
+            raise ValueError(f"capacity must be at least stack + n_step ({stack + n_step}), got {capacity}")
         self.capacity = capacity
+        self.n_step = n_step
+        self.gamma = gamma
         self.stack = stack
         self.padding = padding
         self.frames = np.zeros((capacity, *frame_shape), dtype=dtype)
@@ -90,10 +101,11 @@ class ReplayBuffer:
 
     # -- sampling ----------------------------------------------------------------------------
     def valid_mask(self, idx: np.ndarray) -> np.ndarray:
-        """Which slots may start a transition: written, not a game's last frame, the next slot
-        written, and (once the store has wrapped) a history not overwritten by newer frames."""
+        """Which slots may start a transition: written, not a game's last frame, the ``n_step``
+        slots after it written, and (once the store has wrapped) a history not overwritten by
+        newer frames."""
         newest = (self.cursor - 1) % self.capacity
-        ok = (idx < self.size) & ~self.last[idx] & (idx != newest)
+        ok = (idx < self.size) & ~self.last[idx] & ((newest - idx) % self.capacity >= self.n_step)
         if self.size == self.capacity:
             ok &= (idx - self.cursor) % self.capacity >= self.stack - 1
         return ok
@@ -130,14 +142,40 @@ class ReplayBuffer:
 
     def batch_at(self, idx: np.ndarray) -> Batch:
         """The transitions starting at slots ``idx`` (all must be valid)."""
-        nxt = (idx + 1) % self.capacity
+        if self.n_step == 1:
+            return Batch(
+                obs=self.stacked(idx),
+                actions=self.actions[idx].astype(np.int64),
+                rewards=self.rewards[idx],
+                next_obs=self.stacked((idx + 1) % self.capacity),
+                terminated=self.terminated[idx],
+            )
+        returns, terminated, nxt, discounts = self._n_step_returns(idx)
         return Batch(
             obs=self.stacked(idx),
             actions=self.actions[idx].astype(np.int64),
-            rewards=self.rewards[idx],
+            rewards=returns,
             next_obs=self.stacked(nxt),
-            terminated=self.terminated[idx],
+            terminated=terminated,
+            discounts=discounts,
         )
+
+    def _n_step_returns(self, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Per start slot: the discounted reward sum over up to ``n_step`` slots, whether it
+        ended at a terminal, the slot of the observation to bootstrap from, and gamma^k."""
+        returns = np.zeros(idx.shape, dtype=np.float64)
+        terminated = np.zeros(idx.shape, dtype=bool)
+        open_ = np.ones(idx.shape, dtype=bool)  # still summing
+        steps = np.zeros(idx.shape, dtype=np.int64)
+        for j in range(self.n_step):
+            slot = (idx + j) % self.capacity
+            returns[open_] += self.gamma**j * self.rewards[slot[open_]]
+            steps[open_] += 1
+            ends = self.terminated[slot] | self.truncated[slot]
+            terminated |= open_ & self.terminated[slot]
+            open_ &= ~ends
+        nxt = (idx + steps) % self.capacity
+        return returns.astype(np.float32), terminated, nxt, (self.gamma**steps).astype(np.float32)
 
     # -- state and invariants ---------------------------------------------------------------
     def state_dict(self) -> dict[str, np.ndarray]:

@@ -98,6 +98,13 @@ class AgentSpec(Frozen):
 class ReplaySpec(Frozen):
     capacity: int = Field(50_000, gt=0, description="Transitions held (the paper: 50,000).")
     batch_size: int = Field(32, gt=0, description="Transitions per update.")
+    n_step: int = Field(
+        1,
+        ge=1,
+        le=20,
+        description="Rewards summed per TD target (Sutton 1988; Rainbow used 3): bootstraps with "
+        "gamma^n, cut at lost lives and truncations. 1: DQN's one-step target.",
+    )
 
 
 class ScheduleSpec(Frozen):
@@ -163,6 +170,7 @@ class TrainingSpec(Frozen):
             )
         if self.agent.epsilon_end > self.agent.epsilon_start:
             raise ValueError("agent.epsilon_end must be at most agent.epsilon_start")
-        if r.capacity < self.frame_stack + 2:  # below this no slot may ever start a transition
-            raise ValueError(f"replay.capacity ({r.capacity}) must be at least {self.frame_stack + 2}")
+        least = self.frame_stack + r.n_step + 1  # below this no slot may ever start a transition
+        if r.capacity < least:
+            raise ValueError(f"replay.capacity ({r.capacity}) must be at least {least}")
         return self

@@ -120,7 +120,13 @@ def build(spec: TrainingSpec, device: torch.device) -> Pieces:
         double=a.double_dqn,
     )
     replay = ReplayBuffer(
-        spec.replay.capacity, env.frame_shape, env.frame_stack, env.obs_dtype, e.stack_padding
+        spec.replay.capacity,
+        env.frame_shape,
+        env.frame_stack,
+        env.obs_dtype,
+        e.stack_padding,
+        spec.replay.n_step,
+        a.gamma,
     )
     rng = np.random.default_rng([spec.seed, ACTING_STREAM])
     return Pieces(env, agent, replay, rng)

@@ -140,3 +140,16 @@ def test_bf16_updates_track_fp32_losses():
     assert bf16[-5:].mean() < bf16[:5].mean()
     # weights stay fp32 masters in both
     assert all(p.dtype == torch.float32 for p in agents["bf16"].online.parameters())
+
+
+def test_td_target_with_n_step_discounts():
+    agent = make_agent(gamma=0.9)
+    r, term, next_q = (
+        torch.tensor([3.0, 1.0, 2.0]),
+        torch.tensor([False, False, True]),
+        torch.tensor([8.0] * 3),
+    )
+    one = agent.td_target(r, term, next_q)
+    assert one.tolist() == pytest.approx([3 + 0.9 * 8, 1 + 0.9 * 8, 2])
+    n = agent.td_target(r, term, next_q, torch.tensor([0.729, 0.81, 0.9]))
+    assert n.tolist() == pytest.approx([3 + 0.729 * 8, 1 + 0.81 * 8, 2])  # no bootstrap past a terminal

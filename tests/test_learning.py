@@ -41,7 +41,7 @@ def test_dqn_solves_cartpole(tmp_path, monkeypatch, caplog, precision):
     assert learning.median_best(scores) >= learning.SOLVED_RETURN, bests
 
 
-@pytest.mark.parametrize("option", ["agent.double_dqn=true", "agent.dueling=true"])
+@pytest.mark.parametrize("option", ["agent.double_dqn=true", "agent.dueling=true", "replay.n_step=3"])
 def test_each_agent_option_solves_cartpole(tmp_path, option):
     """Each of the paper's next steps, on alone, learns as the plain agent does (fp32, the
     same seeds, the same bar)."""

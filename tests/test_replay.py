@@ -136,3 +136,36 @@ def test_replayed_stacks_equal_what_the_env_showed_the_agent(padding):
             obs = r.obs
     slots = np.array([s for s, _ in seen])
     np.testing.assert_array_equal(rb.stacked(slots), np.stack([o for _, o in seen]))
+
+
+def test_n_step_returns_stop_at_a_lost_life_and_bootstrap_after_a_truncation():
+    """Issue 12: gamma^n bootstrapping, cut at life-loss terminals and at truncated ends."""
+    replay = ReplayBuffer(20, (1,), 1, np.dtype(np.float32), n_step=3, gamma=0.5)
+    game = [  # (reward, terminated, truncated): a lost life at slot 2, a truncation at slot 6
+        (1, False, False), (2, False, False), (4, True, False), (8, False, False),
+        (16, False, False), (32, False, False), (64, False, True),
+    ]  # fmt: skip
+    for i, (r, term, trunc) in enumerate(game):
+        replay.add(np.array([i], np.float32), 0, r, term, trunc, first=i == 0)
+    replay.add_last(np.array([7], np.float32))  # slot 7: the truncated game's last frame
+    for i in range(8, 12):
+        replay.add(np.array([i], np.float32), 0, 1.0, False, False, first=i == 8)
+    replay.check_valid()
+    idx = np.arange(12)
+    assert replay.valid_mask(idx).tolist() == [True] * 7 + [False, True, False, False, False]
+    ok = idx[replay.valid_mask(idx)]
+    b = replay.batch_at(ok)
+    assert b.rewards.tolist() == [3, 4, 4, 24, 48, 64, 64, 1.75]  # 1 + 2/2 + 4/4, ...
+    assert b.terminated.tolist() == [True, True, True, False, False, False, False, False]
+    # bootstrap from n steps on, or from the frame after the truncation, one step sooner
+    assert b.next_obs[3:, 0].tolist() == [6, 7, 7, 7, 11]
+    assert b.discounts is not None and b.discounts[3:].tolist() == [0.125, 0.125, 0.25, 0.5, 0.125]
+
+
+def test_one_step_batches_are_unchanged_by_the_n_step_path():
+    replay = ReplayBuffer(10, (1,), 1, np.dtype(np.float32))
+    for i in range(6):
+        replay.add(np.array([i], np.float32), 1, float(i), i == 3, False, first=i == 0)
+    b = replay.batch_at(np.array([0, 3, 4]))
+    assert b.discounts is None and b.rewards.tolist() == [0, 3, 4]
+    assert b.next_obs[:, 0].tolist() == [1, 4, 5] and b.terminated.tolist() == [False, True, False]
