@@ -40,7 +40,7 @@ def load_network(spec: ExperimentSpec, model_state: dict[str, Any], device: torc
     probe = make_env(spec.env.observation, 0, spec.env.noop_max, spec.env.frame_skip, spec.env.frame_stack)
     a = spec.agent
     net = build_q_network(
-        spec.env.observation, probe.num_actions, probe.obs_shape, a.mlp_hidden_sizes, a.dueling
+        spec.env.observation, probe.num_actions, probe.obs_shape, a.mlp_hidden_sizes, a.dueling, a.noisy
     )
     net.load_state_dict(model_state)
     return place(net, device).eval(), probe

@@ -38,6 +38,8 @@ class Protocol:
     # the RAM agent's three actions as Breakout plays them; before 2026-12-15 they reached the
     # emulator as NOOP, UP, RIGHT (no LEFT): RAM rewards from then are not comparable
     ram_actions: str = "noop-right-left"
+    # noisy nets are evaluated with their mean weights (eval mode), epsilon-greedy as above
+    noisy_nets: str = "noise-free"
 
     @property
     def protocol_id(self) -> str:

@@ -84,6 +84,7 @@ def train_and_score(seed: int, precision: str, root: Path, overrides: tuple[str,
         c = ck.verify(d)
         net = trainer.build_network(spec, 2, (4,))
         net.load_state_dict(ck.load_torch(c, "model"))
+        net.eval()  # as the analysis plays: noisy layers with their mean weights
         by_step[c.step] = float(np.mean(greedy_returns(net, EVAL_GAMES, EVAL_SEED)))
     return SeedScore(seed, precision, by_step, wall_s)
 

@@ -21,6 +21,7 @@ class UpdateStats:
 
     loss: torch.Tensor
     mean_q: torch.Tensor
+    td_abs: torch.Tensor  # |target - Q| per sample: prioritized replay's new priorities
 
 
 class DQNAgent:
@@ -100,12 +101,17 @@ class DQNAgent:
             q_all = self.online(obs).float()
         target = self.td_target(rewards, terminated, next_q, discounts)
         q = q_all.gather(1, actions[:, None]).squeeze(1)
-        loss = self.td_loss(q, target)
+        if batch.weights is None:
+            loss = self.td_loss(q, target)
+        else:  # prioritized replay: each sample's Huber loss times its importance weight
+            weights = self._to_device(batch.weights)
+            loss = (weights * F.smooth_l1_loss(q, target, reduction="none")).mean()
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         nn.utils.clip_grad_norm_(self.online.parameters(), self.max_grad_norm)
         self.optimizer.step()
-        return UpdateStats(loss=loss.detach(), mean_q=q.detach().mean())
+        td_abs = (target - q).detach().abs()
+        return UpdateStats(loss=loss.detach(), mean_q=q.detach().mean(), td_abs=td_abs)
 
     def next_value(self, next_obs: torch.Tensor) -> torch.Tensor:
         """The bootstrap value of each next state: max_a' Q_target(s', a'), or with Double DQN

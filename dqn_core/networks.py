@@ -20,28 +20,66 @@ def fp32_head(body: nn.Sequential, x: torch.Tensor) -> torch.Tensor:
         return head(x.float())
 
 
+class NoisyLinear(nn.Module):
+    """Fortunato et al. (2018), factorised Gaussian noise: w = mu_w + sigma_w * f(e_out) f(e_in)^T,
+    b = mu_b + sigma_b * f(e_out), f(x) = sign(x) sqrt(|x|). Fresh noise at every forward in
+    training mode (acting and each update), drawn from torch's RNG, which every checkpoint
+    holds; in eval mode the mean weights alone (the evaluation protocol's noise-free greedy)."""
+
+    def __init__(self, in_features: int, out_features: int, sigma0: float = 0.5) -> None:
+        super().__init__()
+        self.in_features, self.out_features = in_features, out_features
+        bound = in_features**-0.5
+        self.weight_mu = nn.Parameter(torch.empty(out_features, in_features).uniform_(-bound, bound))
+        self.bias_mu = nn.Parameter(torch.empty(out_features).uniform_(-bound, bound))
+        self.weight_sigma = nn.Parameter(torch.full((out_features, in_features), sigma0 * bound))
+        self.bias_sigma = nn.Parameter(torch.full((out_features,), sigma0 * bound))
+
+    @staticmethod
+    def _f(x: torch.Tensor) -> torch.Tensor:
+        return x.sign() * x.abs().sqrt()
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if not self.training:
+            return nn.functional.linear(x, self.weight_mu, self.bias_mu)
+        dev = self.weight_mu.device
+        e_in = self._f(torch.randn(self.in_features, device=dev))
+        e_out = self._f(torch.randn(self.out_features, device=dev))
+        weight = self.weight_mu + self.weight_sigma * torch.outer(e_out, e_in)
+        bias = self.bias_mu + self.bias_sigma * e_out
+        return nn.functional.linear(x, weight.to(x.dtype), bias.to(x.dtype))
+
+
+def linear(in_features: int, out_features: int, noisy: bool) -> nn.Module:
+    return NoisyLinear(in_features, out_features) if noisy else nn.Linear(in_features, out_features)
+
+
 class DuelingHead(nn.Module):
     """Wang et al. (2016): Q(s, a) = V(s) + A(s, a) - mean_a' A(s, a'). The mean (not the max)
     makes V and A identifiable and, as the paper found, learns more stably."""
 
-    def __init__(self, in_features: int, num_actions: int) -> None:
+    def __init__(self, in_features: int, num_actions: int, noisy: bool = False) -> None:
         super().__init__()
-        self.value = nn.Linear(in_features, 1)
-        self.advantage = nn.Linear(in_features, num_actions)
+        self.value = linear(in_features, 1, noisy)
+        self.advantage = linear(in_features, num_actions, noisy)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         advantage = self.advantage(x)
         return self.value(x) + advantage - advantage.mean(dim=1, keepdim=True)
 
 
-def q_head(in_features: int, num_actions: int, dueling: bool) -> nn.Module:
-    return DuelingHead(in_features, num_actions) if dueling else nn.Linear(in_features, num_actions)
+def q_head(in_features: int, num_actions: int, dueling: bool, noisy: bool = False) -> nn.Module:
+    if dueling:
+        return DuelingHead(in_features, num_actions, noisy)
+    return linear(in_features, num_actions, noisy)
 
 
 class NatureCNN(nn.Module):
     """Mnih et al. (2015) / the paper: 3 convs, dense 512, one output per action."""
 
-    def __init__(self, in_channels: int, num_actions: int, dueling: bool = False) -> None:
+    def __init__(
+        self, in_channels: int, num_actions: int, dueling: bool = False, noisy: bool = False
+    ) -> None:
         super().__init__()
         self.body = nn.Sequential(
             nn.Conv2d(in_channels, 32, 8, stride=4),
@@ -51,9 +89,9 @@ class NatureCNN(nn.Module):
             nn.Conv2d(64, 64, 3, stride=1),
             nn.ReLU(),
             nn.Flatten(),
-            nn.Linear(64 * 7 * 7, 512),
+            linear(64 * 7 * 7, 512, noisy),  # noisy nets: the dense layers (Fortunato et al.)
             nn.ReLU(),
-            q_head(512, num_actions, dueling),
+            q_head(512, num_actions, dueling, noisy),
         )
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
@@ -71,15 +109,16 @@ class Mlp(nn.Module):
         num_actions: int,
         unpack_bits: bool,
         dueling: bool = False,
+        noisy: bool = False,
     ) -> None:
         super().__init__()
         self.unpack_bits = unpack_bits
         width = in_features * 8 if unpack_bits else in_features
         layers: list[nn.Module] = []
-        for size in hidden_sizes:
-            layers += [nn.Linear(width, size), nn.ReLU()]
+        for i, size in enumerate(hidden_sizes):  # noisy nets: the last hidden layer and the head
+            layers += [linear(width, size, noisy and i == len(hidden_sizes) - 1), nn.ReLU()]
             width = size
-        layers.append(q_head(width, num_actions, dueling))
+        layers.append(q_head(width, num_actions, dueling, noisy))
         self.body = nn.Sequential(*layers)
         self.register_buffer("_shifts", torch.arange(7, -1, -1, dtype=torch.uint8), persistent=False)
 
@@ -104,10 +143,14 @@ def build_q_network(
     obs_shape: tuple[int, ...],
     mlp_hidden_sizes: tuple[int, ...],
     dueling: bool = False,
+    noisy: bool = False,
 ) -> nn.Module:
     """The paper's network for an observation kind: Nature CNN for images, MLP otherwise;
-    ``dueling`` swaps the last layer for a dueling head."""
+    ``dueling`` swaps the last layer for a dueling head, ``noisy`` the dense layers for noisy
+    ones."""
     if observation == "image":
-        return NatureCNN(obs_shape[0], num_actions, dueling)
+        return NatureCNN(obs_shape[0], num_actions, dueling, noisy)
     ram = observation == "ram"
-    return Mlp(obs_shape[0], tuple(mlp_hidden_sizes), num_actions, unpack_bits=ram, dueling=dueling)
+    return Mlp(
+        obs_shape[0], tuple(mlp_hidden_sizes), num_actions, unpack_bits=ram, dueling=dueling, noisy=noisy
+    )

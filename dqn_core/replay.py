@@ -12,6 +12,11 @@ With ``n_step`` > 1 a sampled transition carries the discounted sum of up to n r
 observation n steps on, computed when sampled from the stored slots (no queue to checkpoint):
 the sum stops at a terminal (no bootstrap) or at a truncation (bootstrap from the frame after
 it, one step sooner), and ``discounts`` holds gamma^k for the k steps actually summed.
+
+With ``alpha`` set (proportional prioritized replay, Schaul et al. 2016) slots are drawn with
+probability p_i^alpha / sum p^alpha from a sum tree; a new transition enters at the largest
+priority seen so far, a game's last slot at 0, and ``update_priorities`` sets |TD error| + eps.
+A batch then carries its slots and importance weights (N P(i))^-beta over their maximum.
 """
 
 from __future__ import annotations
@@ -20,6 +25,8 @@ from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
+
+from dqn_core.sum_tree import SumTree
 
 _FIELDS = ("frames", "actions", "rewards", "terminated", "truncated", "first", "last")
 
@@ -35,6 +42,9 @@ class Batch:
     terminated: np.ndarray
     # gamma^k, k the steps between obs and next_obs (None: one step, the agent's own gamma)
     discounts: np.ndarray | None = None
+    # prioritized replay: the slots drawn (for the priority update) and importance weights
+    slots: np.ndarray | None = None
+    weights: np.ndarray | None = None
 
 
 class ReplayBuffer:
@@ -49,6 +59,8 @@ class ReplayBuffer:
         padding: Literal["zeros", "repeat"] = "zeros",
         n_step: int = 1,
         gamma: float = 0.99,
+        alpha: float | None = None,
+        priority_eps: float = 1e-6,
     ) -> None:
         if capacity < stack + n_step:
             raise ValueError(f"capacity must be at least stack + n_step ({stack + n_step}), got {capacity}")
@@ -66,6 +78,10 @@ class ReplayBuffer:
         self.last = np.zeros(capacity, dtype=bool)
         self.cursor = 0  # the slot written next
         self.size = 0  # slots written, at most capacity
+        self.alpha = alpha
+        self.priority_eps = priority_eps
+        self.tree = SumTree(capacity) if alpha is not None else None
+        self.max_priority = 1.0  # of |TD error| + eps, before the alpha power
 
     @property
     def nbytes(self) -> int:
@@ -98,6 +114,9 @@ class ReplayBuffer:
         self.last[i] = last
         self.cursor = (i + 1) % self.capacity
         self.size = min(self.size + 1, self.capacity)
+        if self.tree is not None:
+            weight = 0.0 if last else self.max_priority**self.alpha  # type: ignore[operator]
+            self.tree.update(np.array([i]), np.array([weight]))
 
     # -- sampling ----------------------------------------------------------------------------
     def valid_mask(self, idx: np.ndarray) -> np.ndarray:
@@ -137,8 +156,45 @@ class ReplayBuffer:
             obs[rows, k] = obs[rows, k + 1]
         return obs
 
-    def sample(self, batch_size: int, rng: np.random.Generator) -> Batch:
-        return self.batch_at(self.sample_indices(batch_size, rng))
+    def sample(self, batch_size: int, rng: np.random.Generator, beta: float = 1.0) -> Batch:
+        """A batch drawn uniformly, or by priority (``beta``: the importance-weight exponent)."""
+        if self.tree is None:
+            return self.batch_at(self.sample_indices(batch_size, rng))
+        idx = self.sample_prioritized(batch_size, rng)
+        probs = self.tree.leaves[idx] / self.tree.total
+        weights = (self.size * probs) ** -beta
+        batch = self.batch_at(idx)
+        return Batch(
+            batch.obs,
+            batch.actions,
+            batch.rewards,
+            batch.next_obs,
+            batch.terminated,
+            batch.discounts,
+            slots=idx,
+            weights=(weights / weights.max()).astype(np.float32),
+        )
+
+    def sample_prioritized(self, batch_size: int, rng: np.random.Generator) -> np.ndarray:
+        """Stratified by priority mass: one draw in each of ``batch_size`` equal segments of the
+        total; a draw on a slot that may not start a transition (the newest, a history being
+        overwritten) is drawn again from the whole mass."""
+        assert self.tree is not None
+        total = self.tree.total
+        prefix = (np.arange(batch_size) + rng.random(batch_size)) * (total / batch_size)
+        idx = self.tree.find(np.minimum(prefix, np.nextafter(total, 0)))
+        bad = ~self.valid_mask(idx)
+        while bad.any():
+            idx[bad] = self.tree.find(rng.random(int(bad.sum())) * total)
+            bad = ~self.valid_mask(idx)
+        return idx
+
+    def update_priorities(self, slots: np.ndarray, td_abs: np.ndarray) -> None:
+        """Priorities |TD error| + eps for the slots of the batch just learned from."""
+        assert self.tree is not None and self.alpha is not None
+        priorities = np.asarray(td_abs, dtype=np.float64) + self.priority_eps
+        self.max_priority = max(self.max_priority, float(priorities.max()))
+        self.tree.update(slots, priorities**self.alpha)
 
     def batch_at(self, idx: np.ndarray) -> Batch:
         """The transitions starting at slots ``idx`` (all must be valid)."""
@@ -183,6 +239,9 @@ class ReplayBuffer:
         own arrays, not copies: a checkpoint loader may fill them in place."""
         state = {f: getattr(self, f) for f in _FIELDS}
         state["position"] = np.array([self.cursor, self.size], dtype=np.int64)
+        if self.tree is not None:  # the leaves alone: the sums are rebuilt bit for bit
+            state["priorities"] = self.tree.leaves
+            state["max_priority"] = np.array([self.max_priority], dtype=np.float64)
         return state
 
     def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
@@ -194,6 +253,14 @@ class ReplayBuffer:
             if src is not dst:  # filled in place already when restored from a checkpoint
                 dst[:] = src
         self.cursor, self.size = (int(x) for x in state["position"])
+        if self.tree is not None:
+            if "priorities" not in state:
+                raise ValueError("replay.alpha is set but the checkpoint's replay has no priorities")
+            leaves = self.tree.leaves
+            if state["priorities"] is not leaves:
+                leaves[:] = state["priorities"]
+            self.tree.rebuild()
+            self.max_priority = float(state["max_priority"][0])
         self.check_valid()
 
     def check_valid(self) -> None:

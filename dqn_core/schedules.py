@@ -36,3 +36,9 @@ def checkpoint_steps(total_steps: int, dense_every: int, dense_until: int, spars
     if not steps or steps[-1] != total_steps:
         steps.append(total_steps)
     return steps
+
+
+def beta_at(step: int, total_steps: int, beta_start: float) -> float:
+    """Prioritized replay's importance-weight exponent: linear from ``beta_start`` at step 0
+    to 1 at ``total_steps`` (Schaul et al. 2016), so the bias is corrected fully by the end."""
+    return beta_start + (1.0 - beta_start) * min(1.0, step / total_steps)

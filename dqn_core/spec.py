@@ -87,6 +87,12 @@ class AgentSpec(Frozen):
         description="Dueling head (Wang et al. 2016): a state value and mean-subtracted advantages "
         "instead of one linear layer of Q-values.",
     )
+    noisy: bool = Field(
+        False,
+        description="Noisy nets (Fortunato et al. 2018): factorised Gaussian noise in the dense "
+        "layers explores instead of epsilon-greedy (epsilon is 0 after the random phase); the "
+        "evaluation plays the noise-free mean weights.",
+    )
     precision: Literal["fp32", "bf16"] = Field(
         "fp32",
         description="bf16: the update's forward passes run under bf16 autocast (AMX on recent Xeons, "
@@ -105,6 +111,16 @@ class ReplaySpec(Frozen):
         description="Rewards summed per TD target (Sutton 1988; Rainbow used 3): bootstraps with "
         "gamma^n, cut at lost lives and truncations. 1: DQN's one-step target.",
     )
+    prioritized: bool = Field(
+        False,
+        description="Proportional prioritized replay (Schaul et al. 2016): slots drawn by "
+        "(|TD error| + priority_eps)^alpha, importance weights annealed from beta_start to 1.",
+    )
+    alpha: float = Field(0.6, ge=0, le=1, description="Priority exponent (0: uniform); Schaul et al.: 0.6.")
+    beta_start: float = Field(
+        0.4, ge=0, le=1, description="Importance-weight exponent at step 0, linear to 1 at total_steps."
+    )
+    priority_eps: float = Field(1e-6, gt=0, description="Added to |TD error| so no slot's priority is 0.")
 
 
 class ScheduleSpec(Frozen):

@@ -27,7 +27,7 @@ from dqn_core.metrics import MetricsLog, atomic_write_text, format_duration
 from dqn_core.networks import build_q_network
 from dqn_core.replay import ReplayBuffer
 from dqn_core.run_folder import RunFolder
-from dqn_core.schedules import epsilon_at, is_checkpoint_step
+from dqn_core.schedules import beta_at, epsilon_at, is_checkpoint_step
 from dqn_core.spec import TrainingSpec
 
 log = logging.getLogger(__name__)
@@ -89,7 +89,9 @@ def configure_torch(spec: TrainingSpec, threads: int | None) -> None:
 
 def build_network(spec: TrainingSpec, num_actions: int, obs_shape: tuple[int, ...]) -> torch.nn.Module:
     a = spec.agent
-    return build_q_network(spec.env.observation, num_actions, obs_shape, a.mlp_hidden_sizes, a.dueling)
+    return build_q_network(
+        spec.env.observation, num_actions, obs_shape, a.mlp_hidden_sizes, a.dueling, a.noisy
+    )
 
 
 def build(spec: TrainingSpec, device: torch.device) -> Pieces:
@@ -127,6 +129,8 @@ def build(spec: TrainingSpec, device: torch.device) -> Pieces:
         e.stack_padding,
         spec.replay.n_step,
         a.gamma,
+        spec.replay.alpha if spec.replay.prioritized else None,
+        spec.replay.priority_eps,
     )
     rng = np.random.default_rng([spec.seed, ACTING_STREAM])
     return Pieces(env, agent, replay, rng)
@@ -213,6 +217,8 @@ def _train(
                 spec.agent.epsilon_end,
                 spec.agent.epsilon_decay_steps,
             )
+            if spec.agent.noisy and c.step >= sch.learning_starts:
+                epsilon = 0.0  # the network's noise explores
             action = agent.act(obs, epsilon, rng)
             result = env.step(action)
             replay.add(
@@ -248,7 +254,11 @@ def _train(
 
             # learn
             if c.step >= max(sch.learning_starts, c.updates_resume_step) and c.step % sch.train_every == 0:
-                stats = agent.update(replay.sample(spec.replay.batch_size, rng))
+                beta = beta_at(c.step, sch.total_steps, spec.replay.beta_start)
+                batch = replay.sample(spec.replay.batch_size, rng, beta)
+                stats = agent.update(batch)
+                if batch.slots is not None:
+                    replay.update_priorities(batch.slots, stats.td_abs.cpu().numpy())
                 c.updates += 1
                 loss_sum += stats.loss
                 q_sum += stats.mean_q

@@ -122,6 +122,7 @@ class ExperimentSpec(TrainingSpec):
                 "before the job started"
             )
         frame_bytes = {"image": 84 * 84, "ram": 128, "cartpole": 16}[self.env.observation] + 8
+        frame_bytes += 32 if r.prioritized else 0  # the sum tree: two float64 nodes a slot, to 2^k
         replay_gib = r.capacity * frame_bytes / 2**30
         if replay_gib > 0.9 * res.mem_gb:
             raise ValueError(

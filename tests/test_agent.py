@@ -153,3 +153,30 @@ def test_td_target_with_n_step_discounts():
     assert one.tolist() == pytest.approx([3 + 0.9 * 8, 1 + 0.9 * 8, 2])
     n = agent.td_target(r, term, next_q, torch.tensor([0.729, 0.81, 0.9]))
     assert n.tolist() == pytest.approx([3 + 0.729 * 8, 1 + 0.81 * 8, 2])  # no bootstrap past a terminal
+
+
+def test_noisy_linear_factorised_noise_fresh_in_training_and_none_in_eval():
+    from dqn_core.networks import NoisyLinear, build_q_network
+
+    torch.manual_seed(0)
+    layer = NoisyLinear(6, 3)
+    x = torch.randn(4, 6)
+    mean = torch.nn.functional.linear(x, layer.weight_mu, layer.bias_mu)
+    a, b = layer(x), layer(x)
+    assert not torch.equal(a, b) and not torch.equal(a, mean)  # fresh noise at every forward
+    torch.manual_seed(5)
+    c = layer(x)
+    torch.manual_seed(5)
+    assert torch.equal(c, layer(x))  # the noise comes from torch's RNG (checkpointed)
+    # factorised: the weight noise is an outer product f(e_out) f(e_in)^T, rank one
+    torch.manual_seed(7)
+    e_in, e_out = layer._f(torch.randn(6)), layer._f(torch.randn(3))
+    torch.manual_seed(7)
+    noisy_out = layer(torch.eye(6))  # row i: column i of the noisy weight, plus the noisy bias
+    weight = (noisy_out - (layer.bias_mu + layer.bias_sigma * e_out)).T
+    torch.testing.assert_close(weight, layer.weight_mu + layer.weight_sigma * torch.outer(e_out, e_in))
+    layer.eval()
+    assert torch.equal(layer(x), mean) and torch.equal(layer(x), layer(x))  # noise-free
+    net = build_q_network("image", 4, (4, 84, 84), (16,), dueling=True, noisy=True)
+    noisy = [m for m in net.modules() if isinstance(m, NoisyLinear)]
+    assert len(noisy) == 3  # the dense layer and both streams of the head

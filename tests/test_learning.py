@@ -41,11 +41,21 @@ def test_dqn_solves_cartpole(tmp_path, monkeypatch, caplog, precision):
     assert learning.median_best(scores) >= learning.SOLVED_RETURN, bests
 
 
-@pytest.mark.parametrize("option", ["agent.double_dqn=true", "agent.dueling=true", "replay.n_step=3"])
+@pytest.mark.parametrize(
+    "option",
+    [
+        "agent.double_dqn=true",
+        "agent.dueling=true",
+        "replay.n_step=3",
+        "replay.prioritized=true",
+        "agent.noisy=true",
+        "agent.double_dqn=true agent.dueling=true agent.noisy=true replay.n_step=3 replay.prioritized=true",
+    ],
+)
 def test_each_agent_option_solves_cartpole(tmp_path, option):
     """Each of the paper's next steps, on alone, learns as the plain agent does (fp32, the
     same seeds, the same bar)."""
-    scores = learning.study(SEEDS, "fp32", tmp_path, (option,))
+    scores = learning.study(SEEDS, "fp32", tmp_path, tuple(option.split()))
     bests = [s.best for s in scores]
     print(f"{option}: best per seed {bests}")
     assert learning.median_best(scores) >= learning.SOLVED_RETURN, bests

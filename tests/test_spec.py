@@ -242,3 +242,35 @@ def test_changed_science_is_named_before_new_rules_judge_the_stored_spec(tmp_pat
     (run / "spec.json").write_text(load_experiment("smoke-ram").to_json())
     with pytest.raises(SpecError, match=r"env\.max_episode_steps: stored null, asked 100"):
         check_run_folder(load_experiment("smoke-ram", overrides=["env.max_episode_steps=100"]), tmp_path)
+
+
+def _flat(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        out.update(_flat(v, f"{prefix}{k}.") if isinstance(v, dict) else {f"{prefix}{k}": v})
+    return out
+
+
+@pytest.mark.parametrize(
+    ("name", "differs"),
+    [
+        ("image-double-dqn", {"agent.double_dqn"}),
+        ("image-dueling", {"agent.dueling"}),
+        ("image-nstep", {"replay.n_step"}),
+        ("image-noisy", {"agent.noisy"}),
+        ("image-prioritized", {"replay.prioritized", "agent.learning_rate"}),
+        ("image-50k-buffer-lr2.5e-4", {"agent.learning_rate"}),
+        (
+            "image-rainbow-lite",
+            {
+                "agent.double_dqn", "agent.dueling", "agent.noisy", "agent.learning_rate", "agent.adam_eps",
+                "replay.n_step", "replay.prioritized", "replay.alpha", "schedule.learning_starts",
+                "schedule.target_update_every",
+            },
+        ),
+    ],
+)  # fmt: skip
+def test_each_option_experiment_differs_from_the_paper_agent_only_where_it_says(name, differs):
+    base = _flat(load_experiment("image-50k-buffer").model_dump())
+    mine = _flat(load_experiment(name).model_dump())
+    assert {k for k in base if base[k] != mine[k]} == differs | {"name"}

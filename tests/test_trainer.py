@@ -25,16 +25,39 @@ def stop_after(n_calls: int):
     return should_stop
 
 
+OPTIONS = {  # each of the agent's and replay's options on, and all together
+    "double": {"agent__double_dqn": "true"},
+    "dueling": {"agent__dueling": "true"},
+    "nstep": {"replay__n_step": 3},
+    "prioritized": {"replay__prioritized": "true"},
+    "all": {
+        "agent__double_dqn": "true",
+        "agent__dueling": "true",
+        "replay__n_step": 3,
+        "replay__prioritized": "true",
+    },
+}
+
+
 @pytest.mark.parametrize(
-    ("name", "precision"), [("smoke-ram", "fp32"), ("smoke-image", "bf16"), ("smoke-ram", "bf16")]
+    ("name", "precision", "option"),
+    [
+        ("smoke-ram", "fp32", None),
+        ("smoke-image", "bf16", None),
+        ("smoke-ram", "bf16", None),
+        *[("smoke-ram", "fp32", option) for option in OPTIONS],
+        ("smoke-image", "bf16", "all"),
+    ],
 )
-def test_interrupted_and_resumed_equals_uninterrupted(tmp_path, monkeypatch, name, precision):
+def test_interrupted_and_resumed_equals_uninterrupted(tmp_path, monkeypatch, name, precision, option):
     """smoke-image takes bf16 where the machine has bf16 units, else fp32; smoke-ram in bf16
-    forces autocast on (cheap for an MLP on any CPU), so bf16 resumes are always tested."""
+    forces autocast on (cheap for an MLP on any CPU), so bf16 resumes are always tested. With
+    each option on, its state (the sum tree's priorities) must come back exactly too."""
     if name == "smoke-ram" and precision == "bf16":
         monkeypatch.setattr(machine, "bf16_native", lambda device: True)
     spec = small_spec(
         name,
+        **OPTIONS.get(option or "", {}),
         agent__precision=precision,
         schedule__total_steps=1_200,
         schedule__learning_starts=300,
