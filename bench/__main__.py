@@ -94,6 +94,19 @@ def bench_parts(device: torch.device) -> dict[str, float]:
     for i in range(5_000):
         replay.add(obs[-1], 0, 0.0, False, False, i == 0)
     out["sample_batch32_ms"] = 1e3 * timed(lambda: replay.sample(32, rng), 50, device)
+    # prioritized replay's extra work per update: a stratified draw down the sum tree, the
+    # weights, and the priority update, on a full 50k store (uniform sampling beside it)
+    per = ReplayBuffer(50_000, (84, 84), 4, np.dtype(np.uint8), alpha=0.6)
+    for i in range(50_000):
+        per.add(obs[-1], 0, 0.0, False, False, i == 0)
+    per.update_priorities(np.arange(49_000), rng.random(49_000))
+
+    def per_step() -> None:
+        b = per.sample(32, rng, beta=0.5)
+        assert b.slots is not None
+        per.update_priorities(b.slots, rng.random(32))
+
+    out["sample_batch32_prioritized_ms"] = 1e3 * timed(per_step, 50, device)
     return out
 
 
@@ -274,6 +287,10 @@ def main() -> int:
 
 
 def table(r: dict[str, Any]) -> str:
+    uniform_ms = r["parts"]["update_batch32_fp32_ms"] + r["parts"]["sample_batch32_ms"]
+    per_extra_pct = (
+        100 * (r["parts"]["sample_batch32_prioritized_ms"] - r["parts"]["sample_batch32_ms"]) / uniform_ms
+    )
     p, m = r["parts"], r["machine"]
     lines = [
         f"machine: {m['cpu']}, {m['cores']} cores, torch {m['torch']}, device {m['gpu'] or m['device']}",
@@ -286,6 +303,9 @@ def table(r: dict[str, Any]) -> str:
         f"| update, batch 32, fp32 / bf16 | {p['update_batch32_fp32_ms']:.1f} / "
         f"{p['update_batch32_bf16_ms']:.1f} ms |",
         f"| replay sample, batch 32 | {p['sample_batch32_ms']:.2f} ms |",
+        f"| prioritized replay sample + priority update, batch 32 (50k slots) | "
+        f"{p['sample_batch32_prioritized_ms']:.2f} ms, {per_extra_pct:.1f}% more than a uniform fp32 "
+        "update + sample |",
     ]
     if not m["bf16_native"]:
         lines.append("| ours (bf16) | not run: no bf16 units here, so the trainer keeps fp32 |")

@@ -116,7 +116,7 @@ class ReplayBuffer:
         self.size = min(self.size + 1, self.capacity)
         if self.tree is not None:
             weight = 0.0 if last else self.max_priority**self.alpha  # type: ignore[operator]
-            self.tree.update(np.array([i]), np.array([weight]))
+            self.tree.update_one(i, weight)
 
     # -- sampling ----------------------------------------------------------------------------
     def valid_mask(self, idx: np.ndarray) -> np.ndarray:

@@ -33,6 +33,7 @@ def test_sums_stay_exact_after_many_updates():
     for _ in range(2000):
         slots = rng.integers(0, 1000, size=32)
         tree.update(slots, rng.random(32) * 10)
+        tree.update_one(int(rng.integers(1000)), float(rng.random()))
     fresh = SumTree(1000)
     fresh.leaves[:] = tree.leaves
     fresh.rebuild()
