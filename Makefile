@@ -77,7 +77,8 @@ analyze: venv
 		$(WAIT_FLAG) $(if $(MAX_EPISODE_STEPS),--max-episode-steps "$$MAX_EPISODE_STEPS")
 
 compare: venv
-	@$(PY) -m analysis compare --exps "$$EXPS" --by "$$BY" --results "$$RESULTS"
+	@$(PY) -m analysis compare --exps "$$EXPS" --by "$$BY" --results "$$RESULTS" --episodes "$$EPISODES" \
+		$(if $(MAX_EPISODE_STEPS),--max-episode-steps "$$MAX_EPISODE_STEPS")
 
 videos: venv
 	@$(PY) -m analysis videos $(RUN_ARGS) --results "$$RESULTS" --episodes "$$EPISODES" \

@@ -44,6 +44,21 @@ def _seed(args: argparse.Namespace) -> int | None:
     return int(args.seed)
 
 
+def _exp(args: argparse.Namespace) -> str:
+    """``EXP``: an experiment name (what jobs/experiments/ and RUNS hold), never a path or pattern."""
+    import re
+
+    from jobs.spec import NAME_MAX_CHARS, NAME_PATTERN
+
+    exp = args.exp or ""
+    if not exp or not re.fullmatch(NAME_PATTERN, exp) or len(exp) > NAME_MAX_CHARS:
+        raise UsageError(
+            f"EXP={exp!r}: expected an experiment name (lower-case letters, digits, '.', '_', '-'); "
+            f"runs there: {_known(Path(args.runs))}"
+        )
+    return exp
+
+
 def _known(runs: Path) -> str:
     from dqn_core.run_folder import find_runs
 
@@ -62,7 +77,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     runs_root, results = Path(args.runs), Path(args.results)
     protocol = _protocol(args)
     seed = _seed(args)
-    if not args.exp or not runs_of(runs_root, args.exp, seed):
+    args.exp = _exp(args)
+    if not runs_of(runs_root, args.exp, seed):
         raise UsageError(
             f"no runs of EXP={args.exp!r}{'' if seed is None else f' SEED={seed}'} under {runs_root}; "
             f"runs there: {_known(runs_root)}"
@@ -83,11 +99,14 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         if seed is not None:
             command += ["--seed", str(seed)]
         log_dir = experiment_logs(runs_root, args.exp, "analysis")
-        job_id, log_path = submit_command(command, spec, log_dir, f"analyze-{args.exp}", args.wait)
+        try:
+            job_id, log_path = submit_command(command, spec, log_dir, f"analyze-{args.exp}", args.wait)
+        except RuntimeError as e:  # submitit's FailedJobError (sbatch refused) or a failed job
+            raise UsageError(f"the analysis job did not run: {' '.join(str(e).split())[:400]}") from None
         print(f"submitted analysis job {job_id}; log: {log_path}")
         return 0
     report = analyze(runs_root, results, args.exp, seed, protocol)
-    summary = tables.read(results, "summary")
+    summary = tables.read(results, "summary", protocol.protocol_id)
     mine = summary.filter(pc.equal(summary["experiment"], args.exp)) if summary.num_rows else summary
     if mine.num_rows:
         plots.learning_curves(mine, args.exp, results / "plots")
@@ -117,11 +136,12 @@ def cmd_compare(args: argparse.Namespace) -> int:
         raise UsageError('EXPS is required, e.g. EXPS="ram-50k-buffer image-50k-buffer"')
     if args.by not in BUDGETS:
         raise UsageError(f"BY={args.by!r}: choose one of {', '.join(BUDGETS)}")
+    protocol = _protocol(args)
     try:
-        print(compare(Path(args.results), experiments, args.by))
+        print(compare(Path(args.results), experiments, args.by, protocol.protocol_id))
     except LookupError as e:
-        raise UsageError(str(e)) from None
-    summary = tables.read(Path(args.results), "summary")
+        raise UsageError(f"{e} (under the protocol of EPISODES={protocol.episodes})") from None
+    summary = tables.read(Path(args.results), "summary", protocol.protocol_id)
     plots.comparison_curves(summary, experiments, args.by, Path(args.results) / "plots")
     print(f"\nwritten under {args.results}/compare and {args.results}/plots")
     return 0
@@ -136,7 +156,8 @@ def cmd_videos(args: argparse.Namespace) -> int:
     runs_root, results = Path(args.runs), Path(args.results)
     protocol = _protocol(args)
     seed = _seed(args)
-    runs = runs_of(runs_root, args.exp or "", seed)
+    args.exp = _exp(args)
+    runs = runs_of(runs_root, args.exp, seed)
     if not runs:
         raise UsageError(f"no runs of EXP={args.exp!r} under {runs_root}; runs there: {_known(runs_root)}")
     count = 0
@@ -162,6 +183,10 @@ def cmd_publish(args: argparse.Namespace) -> int:
     experiments = args.exps.split()
     if not experiments:
         raise UsageError('EXPS is required, e.g. EXPS="image-50k-buffer ram-50k-buffer"')
+    for exp in experiments:
+        _exp(argparse.Namespace(exp=exp, runs=args.runs))
+    if not args.out:
+        raise UsageError("PUBLISHED is empty: name the folder to publish into (default results/published)")
     out = Path(args.out)
     if out.resolve() == Path(args.results).resolve():
         raise UsageError(f"PUBLISHED={args.out!r} must differ from RESULTS")
@@ -194,6 +219,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--exps", default="")
     p.add_argument("--by", default="lives")
     p.add_argument("--results", default="results")
+    p.add_argument("--episodes", default="100")
+    p.add_argument("--max-episode-steps", default="27000")
     p.set_defaults(fn=cmd_compare)
     p = sub.add_parser("publish")
     p.add_argument("--exps", default="")

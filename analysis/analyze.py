@@ -18,6 +18,7 @@ from analysis import tables
 from analysis.evaluate import Episode, evaluate, load_network
 from analysis.protocol import Protocol
 from dqn_core import checkpoint as ck
+from dqn_core.envs import ACTION_MAP
 from dqn_core.machine import pick_device
 from dqn_core.run_folder import RunFolder, find_runs
 from jobs.spec import ExperimentSpec
@@ -100,6 +101,10 @@ def analyze(
                 c = ck.verify(d)
             except ck.CheckpointError as e:
                 log.warning("skipping checkpoint that fails verification: %s", e)
+                report.skipped_bad += 1
+                continue
+            if spec.env.observation == "ram" and ck.load_state(c).get("action_map") != ACTION_MAP:
+                log.warning("skipping %s: trained with the old RAM actions (no LEFT)", c.path)
                 report.skipped_bad += 1
                 continue
             summary_path = tables.partition_dir(

@@ -155,11 +155,12 @@ def write_all(out_dir: Path, name: str, table: pa.Table, markdown: str) -> None:
         tmp.replace(final)
 
 
-def compare(results_root: Path, experiments: list[str], by: str) -> str:
-    """Build both tables, write them under RESULTS/compare/, return the markdown."""
+def compare(results_root: Path, experiments: list[str], by: str, protocol_id: str) -> str:
+    """Build both tables from the rows of one protocol, write them under RESULTS/compare/,
+    return the markdown."""
     if by not in BUDGETS:
         raise ValueError(f"BY={by!r}: choose one of {', '.join(BUDGETS)}")
-    summary = tables.read(results_root, "summary")
+    summary = tables.read(results_root, "summary", protocol_id)
     matched = matched_budgets(summary, experiments, by)
     literature = against_literature(summary, experiments)
     md_matched = markdown_matched(matched, experiments, by)

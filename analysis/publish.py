@@ -11,6 +11,7 @@ own loop can re-evaluate them). Nothing is evaluated here: what is copied is wha
 from __future__ import annotations
 
 import json
+import os
 import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -51,6 +52,15 @@ def _evaluated(results: Path, table: str, spec: ExperimentSpec, protocol: Protoc
     return sorted(part.glob(f"ckpt-*-{protocol.protocol_id}.parquet"))
 
 
+def _verified_as_measured(run: RunFolder, step: int, sha256: str) -> ck.Checkpoint | None:
+    """The checkpoint at ``step`` if it verifies and holds the weights the rows measured."""
+    try:
+        c = ck.verify(run.checkpoint_dir(step))
+    except ck.CheckpointError:
+        return None
+    return c if c.manifest["files"]["model.pt"]["sha256"] == sha256 else None
+
+
 def publish_run(run: RunFolder, results: Path, out_root: Path, protocol: Protocol, out: Published) -> None:
     spec = ExperimentSpec.model_validate(json.loads(run.spec_path.read_text()))
     summaries = _evaluated(results, "summary", spec, protocol)
@@ -69,15 +79,27 @@ def publish_run(run: RunFolder, results: Path, out_root: Path, protocol: Protoco
     else:
         out.notes.append(f"{spec.name} seed {spec.seed}: episodes ({size / 2**20:.1f} MiB) left out")
 
-    summary = pq.read_table(summaries)
-    rows = summary.to_pylist()
-    newest = max(r["checkpoint_step"] for r in rows)
-    best = max(rows, key=lambda r: (r["reward_mean"], r["checkpoint_step"]))["checkpoint_step"]
+    # the newest and the best evaluated checkpoints that still hold the measured weights
+    rows = pq.read_table(summaries).to_pylist()
+    held = {
+        r["checkpoint_step"]: c
+        for r in rows
+        if (c := _verified_as_measured(run, r["checkpoint_step"], r["checkpoint_sha256"]))
+    }
+    if not held:
+        raise LookupError(
+            f"{spec.name} seed {spec.seed}: no evaluated checkpoint under {run.checkpoints} still "
+            "verifies with the weights it was evaluated with"
+        )
+    newest = max(held)
+    best_row = max(
+        (r for r in rows if r["checkpoint_step"] in held),
+        key=lambda r: (r["reward_mean"], r["checkpoint_step"]),
+    )
+    best = best_row["checkpoint_step"]
 
-    # the newest evaluated weights, as the checkpoint the summary rows name (same sha256)
-    ckpt = ck.verify(run.checkpoint_dir(newest))
     published_run = RunFolder.of(out_root / "runs", spec.name, spec.seed)
-    exported = ck.export_weights(ckpt, published_run.checkpoint_dir(newest))
+    exported = ck.export_weights(held[newest], published_run.checkpoint_dir(newest))
     _copy(run.spec_path, published_run.spec_path, out)
     out.files.append(exported.path)
 
@@ -85,7 +107,7 @@ def publish_run(run: RunFolder, results: Path, out_root: Path, protocol: Protoco
         row = best_and_median(results, spec, best, protocol)["best"]
         name = f"best-{spec.name}-seed-{spec.seed}-step-{best:010d}-reward-{row['reward']:.0f}.mp4"
         out.files.append(render_episode(spec, protocol, row, out_root / "videos" / name))
-        weights = ck.load_torch(ck.verify(run.checkpoint_dir(best)), "model")
+        weights = ck.load_torch(held[best], "model")
         out.files.append(q_values_for_checkpoint(results, spec, best, protocol, weights, out_root / "plots"))
 
 
@@ -93,7 +115,33 @@ def publish(
     runs_root: Path, results: Path, experiments: list[str], out_root: Path, protocol: Protocol
 ) -> Published:
     """Publish every run of ``experiments`` found under ``runs_root`` and evaluated in
-    ``results``; raises LookupError (a user's mistake) when one has no runs or no evaluations."""
+    ``results`` into ``out_root``, built aside and swapped in whole (nothing of an earlier
+    publication stays: no other protocol's rows, no experiment left out this time). Raises
+    LookupError (a user's mistake) when one has no runs or no evaluations."""
+    runs_root, out_root = runs_root.resolve(), out_root.resolve()
+    exported = out_root / "runs"
+    if exported == runs_root or runs_root in exported.parents or exported in runs_root.parents:
+        raise LookupError(f"PUBLISHED={out_root} would put its runs/ in or over RUNS={runs_root}")
+    build = out_root.with_name(f".tmp-{out_root.name}-{os.getpid()}")
+    shutil.rmtree(build, ignore_errors=True)
+    try:
+        out = _publish_into(runs_root, results, experiments, build, protocol)
+        old = out_root.with_name(f".old-{out_root.name}-{os.getpid()}")
+        if out_root.exists():
+            out_root.rename(old)
+        build.rename(out_root)
+        shutil.rmtree(old, ignore_errors=True)
+    except BaseException:
+        shutil.rmtree(build, ignore_errors=True)
+        raise
+    out.root = out_root
+    out.files = [out_root / f.relative_to(build) for f in out.files]
+    return out
+
+
+def _publish_into(
+    runs_root: Path, results: Path, experiments: list[str], out_root: Path, protocol: Protocol
+) -> Published:
     out = Published(out_root)
     for experiment in experiments:
         runs = runs_of(runs_root, experiment, None)
@@ -101,12 +149,12 @@ def publish(
             raise LookupError(f"no runs of {experiment!r} under {runs_root}")
         for run in runs:
             publish_run(run, results, out_root, protocol, out)
-    summary = tables.read(out_root, "summary")
+    summary = tables.read(out_root, "summary", protocol.protocol_id)
     for experiment in experiments:
         mine = summary.filter(pc.equal(summary["experiment"], experiment))
         out.files += plots.learning_curves(mine, experiment, out_root / "plots")
     for by in BUDGETS:
-        compare(out_root, experiments, by)
+        compare(out_root, experiments, by, protocol.protocol_id)
     for by in plots.X_AXES:
         out.files.append(plots.comparison_curves(summary, experiments, by, out_root / "plots"))
     out.files += sorted((out_root / "compare").glob("*"))

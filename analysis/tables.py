@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute as pc
 import pyarrow.dataset as ds
 import pyarrow.parquet as pq
 
@@ -121,8 +122,8 @@ def summarize_rewards(rewards: np.ndarray, truncated: np.ndarray, seed: int = 0)
     """Statistics of one checkpoint's episodes; the CI is a 95% bootstrap of the mean."""
     r = np.asarray(rewards, dtype=np.float64)
     ci_low, ci_high = bootstrap_mean_ci(r, seed)
-    q25, q75 = np.percentile(r, [25, 75])
-    middle = r[(r >= q25) & (r <= q75)]
+    quarter = r.size // 4  # the interquartile mean: the middle half, sorted (never empty)
+    middle = np.sort(r)[quarter : r.size - quarter]
     return {
         "n_episodes": int(r.size),
         "reward_mean": float(r.mean()),
@@ -138,8 +139,17 @@ def summarize_rewards(rewards: np.ndarray, truncated: np.ndarray, seed: int = 0)
     }
 
 
-def read(root: Path, table: str) -> pa.Table:
-    """A whole table with ``experiment`` and ``seed`` columns from the partition folders."""
+def read(root: Path, table: str, protocol_id: str | None = None) -> pa.Table:
+    """A whole table with ``experiment`` and ``seed`` columns from the partition folders; with
+    ``protocol_id``, only the rows measured under that protocol (a results root holds every
+    protocol a checkpoint was ever evaluated under: never average across them)."""
+    whole = _read_all(root, table)
+    if protocol_id is None or not whole.num_rows:
+        return whole
+    return whole.filter(pc.equal(whole["protocol_id"], protocol_id))
+
+
+def _read_all(root: Path, table: str) -> pa.Table:
     path = root / table
     if not path.is_dir() or not any(path.rglob("*.parquet")):
         schema = EPISODES_SCHEMA if table == "episodes" else SUMMARY_SCHEMA

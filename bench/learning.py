@@ -23,7 +23,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from torch.nn import functional as F
 
 from dqn_core import agent as agent_mod
 from dqn_core import checkpoint as ck
@@ -112,7 +111,7 @@ def mutant(name: str) -> Iterator[None]:
             rewards + (self.gamma if discounts is None else discounts) * next_q
         )
     elif name == "flipped-sign":  # gradient ascent on the TD error
-        cls.td_loss = lambda self, q, target: -F.smooth_l1_loss(q, target)
+        cls.td_loss = lambda self, q, target, weights=None: -saved[1](self, q, target, weights)
     else:
         raise ValueError(f"mutant {name!r}: expected one of {', '.join(MUTANTS)}")
     try:

@@ -101,11 +101,8 @@ class DQNAgent:
             q_all = self.online(obs).float()
         target = self.td_target(rewards, terminated, next_q, discounts)
         q = q_all.gather(1, actions[:, None]).squeeze(1)
-        if batch.weights is None:
-            loss = self.td_loss(q, target)
-        else:  # prioritized replay: each sample's Huber loss times its importance weight
-            weights = self._to_device(batch.weights)
-            loss = (weights * F.smooth_l1_loss(q, target, reduction="none")).mean()
+        weights = None if batch.weights is None else self._to_device(batch.weights)
+        loss = self.td_loss(q, target, weights)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         nn.utils.clip_grad_norm_(self.online.parameters(), self.max_grad_norm)
@@ -134,8 +131,14 @@ class DQNAgent:
         discount = self.gamma if discounts is None else discounts
         return rewards + discount * (1.0 - terminated.float()) * next_q
 
-    def td_loss(self, q: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-        return F.smooth_l1_loss(q, target)
+    def td_loss(
+        self, q: torch.Tensor, target: torch.Tensor, weights: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """Huber loss, averaged over the batch; with prioritized replay each sample's loss
+        times its importance weight."""
+        if weights is None:
+            return F.smooth_l1_loss(q, target)
+        return (weights * F.smooth_l1_loss(q, target, reduction="none")).mean()
 
     def sync_target(self) -> None:
         self.target.load_state_dict(self.online.state_dict())

@@ -31,6 +31,8 @@ log = logging.getLogger(__name__)
 
 MANIFEST = "manifest.json"
 FORMAT_VERSION = 1
+# what a manifest of export_weights says: weights to evaluate, not a checkpoint to resume
+WEIGHTS_EXPORT = "weights-export"
 _TMP_PREFIX = ".tmp-"
 _ARRAY_SUFFIX = ".npy.zst"
 _CODEC = "zstd"  # Arrow's streaming zstd (level 1): ~2 GB/s each way on Breakout frames here
@@ -158,6 +160,12 @@ def export_weights(ckpt: Checkpoint, dest: Path) -> Checkpoint:
     ``dest`` as a checkpoint of its own, manifest included: enough to evaluate it (``make
     analyze``) or load it in one's own loop, not to resume training (no optimizer, no replay)."""
     keep = ("model.pt", "state.json")
+    if dest.resolve() == ckpt.path.resolve():
+        raise ValueError(f"{dest}: the export would replace the checkpoint it copies")
+    if (dest / MANIFEST).exists():
+        old = read_manifest(dest)
+        if old.get("kind") != WEIGHTS_EXPORT:
+            raise ValueError(f"{dest} holds a training checkpoint: an export never replaces one")
     dest.parent.mkdir(parents=True, exist_ok=True)
     tmp = dest.parent / f"{_TMP_PREFIX}{dest.name}-{os.getpid()}"
     shutil.rmtree(tmp, ignore_errors=True)
@@ -168,11 +176,17 @@ def export_weights(ckpt: Checkpoint, dest: Path) -> Checkpoint:
             with open(tmp / rel, "rb+") as f:
                 os.fsync(f.fileno())
         files = {rel: ckpt.manifest["files"][rel] for rel in keep}
-        manifest = {"format": FORMAT_VERSION, "step": ckpt.step, "has_replay": False, "files": files}
+        manifest = {
+            "format": FORMAT_VERSION,
+            "step": ckpt.step,
+            "has_replay": False,
+            "files": files,
+            "kind": WEIGHTS_EXPORT,
+        }
         _write_manifest(tmp, manifest)
         verify(tmp)  # the copies are the bytes the original manifest vouched for
         if dest.exists():
-            shutil.rmtree(dest)  # an earlier export of this step (never a training checkpoint)
+            shutil.rmtree(dest)  # an earlier export of this step (checked above)
         os.rename(tmp, dest)
         _fsync_dir(dest.parent)
     except BaseException:

@@ -25,6 +25,9 @@ MINIMAL_ACTION_NAMES = ("NOOP", "FIRE", "RIGHT", "LEFT")
 FIRE = 1
 IMAGE_ACTIONS = (0, 1, 2, 3)
 RAM_ACTIONS = (0, 2, 3)
+# Recorded in every checkpoint: before it, the RAM agent's indices reached ale.act unmapped
+# (it played NOOP, UP, RIGHT); a RAM checkpoint without it is from that agent.
+ACTION_MAP = "minimal-set"
 # The agent's action i by name, per observation kind (plots and videos label actions with it)
 ACTION_NAMES = {
     "image": tuple(MINIMAL_ACTION_NAMES[a] for a in IMAGE_ACTIONS),

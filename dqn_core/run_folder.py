@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import fcntl
+import glob
 import json
 import logging
 import os
@@ -29,10 +30,15 @@ def checkpoint_name(step: int) -> str:
     return f"{CHECKPOINT_PREFIX}{step:010d}"
 
 
-def find_runs(runs_root: Path | str, experiment: str = "*", seed: int | None = None) -> list[RunFolder]:
-    """The run folders under ``runs_root`` (those with a spec.json), sorted; ``experiment`` may
-    be a glob pattern, ``seed`` narrows to one seed."""
-    pattern = f"{experiment}/{SEED_PREFIX}{'*' if seed is None else seed}/spec.json"
+def find_runs(
+    runs_root: Path | str, experiment: str | None = None, seed: int | None = None
+) -> list[RunFolder]:
+    """The run folders under ``runs_root`` (those with a spec.json), sorted: of ``experiment``
+    (a name, never a pattern; None: every experiment), of one ``seed`` if given."""
+    if experiment is not None and (not experiment or "/" in experiment or experiment in (".", "..")):
+        return []
+    name = "*" if experiment is None else glob.escape(experiment)
+    pattern = f"{name}/{SEED_PREFIX}{'*' if seed is None else seed}/spec.json"
     return [RunFolder(p.parent) for p in sorted(Path(runs_root).glob(pattern))]
 
 

@@ -28,6 +28,8 @@ class Frozen(BaseModel):
             raise ValueError(
                 f"expected a number, got {'a boolean' if isinstance(value, bool) else 'a string'}"
             )
+        if field.annotation is bool and not isinstance(value, bool):
+            raise ValueError("expected true or false")
         listed = isinstance(value, list | tuple) and any(isinstance(v, bool | str) for v in value)
         if listed and "int" in str(field.annotation):
             raise ValueError("expected numbers, got a boolean or a string among them")

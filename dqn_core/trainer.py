@@ -21,7 +21,7 @@ import torch
 
 from dqn_core import checkpoint as ckpt_io
 from dqn_core.agent import DQNAgent
-from dqn_core.envs import BreakoutEnv, CartPoleEnv, make_env
+from dqn_core.envs import ACTION_MAP, BreakoutEnv, CartPoleEnv, make_env
 from dqn_core.machine import keep_freed_memory, pick_device, precision_for, usable_threads
 from dqn_core.metrics import MetricsLog, atomic_write_text, format_duration
 from dqn_core.networks import build_q_network
@@ -332,6 +332,7 @@ def save(run: RunFolder, c: Counters, obs: np.ndarray, pieces: Pieces, keep_repl
         "counters": c.__dict__,
         "rng": pieces.rng.bit_generator.state,
         "env": pieces.env.get_state(),
+        "action_map": ACTION_MAP,
     }
     arrays = {f"replay/{k}": v for k, v in pieces.replay.state_dict().items()}
     arrays["obs"] = obs
@@ -351,11 +352,33 @@ def save(run: RunFolder, c: Counters, obs: np.ndarray, pieces: Pieces, keep_repl
     log.info("checkpoint step %d written in %.2f s", c.step, time.monotonic() - t)
 
 
+class NotResumable(RuntimeError):
+    """A checkpoint this trainer must not resume: published weights, or the old RAM actions."""
+
+
+def refuse_unresumable(ckpt: ckpt_io.Checkpoint, env: Any) -> None:
+    if ckpt.manifest.get("kind") == ckpt_io.WEIGHTS_EXPORT:
+        raise NotResumable(
+            f"{ckpt.path} is published weights (make publish), not a training checkpoint: "
+            "train in a run folder of its own"
+        )
+    if (
+        getattr(env, "observation", None) == "ram"
+        and ckpt_io.load_state(ckpt).get("action_map") != ACTION_MAP
+    ):
+        raise NotResumable(
+            f"{ckpt.path} was trained before the RAM agent's actions were fixed (it played NOOP, "
+            "UP, RIGHT: no LEFT); its weights mean other actions now. Move the run folder aside "
+            "and start afresh"
+        )
+
+
 def restore(
     ckpt: ckpt_io.Checkpoint, pieces: Pieces, with_replay: bool = True
 ) -> tuple[Counters, np.ndarray]:
     """Put every piece back as it was at ``ckpt`` (the replay too, unless ``with_replay`` is
     false); returns the counters and current obs."""
+    refuse_unresumable(ckpt, pieces.env)
     agent = pieces.agent
     dev = agent.device
     agent.online.load_state_dict(ckpt_io.load_torch(ckpt, "model", dev))

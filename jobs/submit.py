@@ -12,6 +12,7 @@ import sys
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any
 
 import submitit
@@ -20,6 +21,7 @@ from dqn_core import checkpoint as ckpt_io
 from dqn_core.metrics import atomic_write_text
 from dqn_core.run_folder import RunFolder, experiment_logs
 from dqn_core.schedules import checkpoint_steps
+from dqn_core.trainer import NotResumable, refuse_unresumable
 from jobs import ledger
 from jobs.catalogue import SpecError
 from jobs.job import TrainingJob
@@ -71,6 +73,11 @@ def check_run_folder(spec: ExperimentSpec, runs_root: Path) -> tuple[RunFolder, 
             ) from None
         _refuse_other_science(run, stored.model_dump(mode="json"), spec)
     latest = ckpt_io.latest_verified(run.checkpoints, need_replay=False, deep=False)
+    if latest is not None:
+        try:
+            refuse_unresumable(latest, SimpleNamespace(observation=spec.env.observation))
+        except NotResumable as e:
+            raise SpecError(str(e)) from None
     finished = latest is not None and latest.step >= spec.schedule.total_steps
     if finished and latest is not None:  # "finished" only when the final checkpoint is whole
         try:

@@ -160,7 +160,7 @@ def test_two_analyses_at_once_do_not_duplicate_rows(runs, tmp_path):
 def test_compare_reads_only_parquet_and_videos_replay_exactly(runs, tmp_path):
     analyze(runs, tmp_path, "smoke-ram", None, PROTOCOL)
     shutil.copytree(tmp_path / "summary", tmp_path / "only" / "summary")  # no runs, no checkpoints
-    md = compare(tmp_path / "only", ["smoke-ram"], "lives")
+    md = compare(tmp_path / "only", ["smoke-ram"], "lives", PROTOCOL.protocol_id)
     assert "| training lives | smoke-ram |" in md and "episodes (6)" in md
     assert "DQN | 385.5" in md and "selected after the fact" in md
     for suffix in ("parquet", "csv", "md"):
@@ -228,12 +228,31 @@ def test_publish_gathers_a_results_root_that_re_evaluates_from_its_own_weights(r
     assert analyze(out / "runs", tmp_path / "again", "smoke-ram", None, other).evaluated == 1
     with pytest.raises(LookupError, match="run make analyze first"):
         publish(runs, tmp_path / "empty", ["smoke-ram"], tmp_path / "p2", PROTOCOL)
+    # published again under another protocol: the folder holds that protocol's rows alone
+    analyze(runs, results, "smoke-ram", None, other)
+    publish(runs, results, ["smoke-ram"], out, other)
+    assert set(tables.read(out, "summary")["protocol_id"].to_pylist()) == {other.protocol_id}
+    # never in or over the training runs; never over a training checkpoint
+    shutil.copytree(runs, tmp_path / "w" / "runs")
+    with pytest.raises(LookupError, match="in or over RUNS"):  # PUBLISHED=. with RUNS=runs
+        publish(tmp_path / "w" / "runs", results, ["smoke-ram"], tmp_path / "w", PROTOCOL)
+    training = ck.verify(runs / "smoke-ram" / "seed-0" / "checkpoints" / "step-0000003000")
+    with pytest.raises(ValueError, match="replace"):
+        ck.export_weights(training, training.path)
+    with pytest.raises(ValueError, match="training checkpoint"):
+        ck.export_weights(exported, training.path)
+    assert ck.verify(training.path).has_replay  # untouched
 
 
 @pytest.mark.parametrize(
     "argv, expected",
     [
-        (["evaluate", "--exp", ""], "no runs of EXP=''"),
+        (["evaluate", "--exp", ""], "EXP='': expected an experiment name"),
+        (["evaluate", "--exp", "/etc"], "EXP='/etc': expected an experiment name"),
+        (["evaluate", "--exp", "*"], "EXP='*': expected an experiment name"),
+        (["videos", "--exp", ""], "EXP='': expected an experiment name"),
+        (["evaluate", "--exp", "nope"], "no runs of EXP='nope'"),
+        (["publish", "--exps", "../x"], "EXP='../x': expected an experiment name"),
         (["evaluate", "--exp", "smoke-ram", "--episodes", "many"], "expected positive integers"),
         (["compare", "--exps", ""], "EXPS is required"),
         (["compare", "--exps", "smoke-ram", "--by", "weeks"], "BY='weeks': choose one of"),

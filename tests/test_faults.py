@@ -333,3 +333,34 @@ def test_submit_refuses_while_an_attempt_holds_the_run(tmp_path):
     finally:
         holder.kill()
         holder.wait()
+
+
+def test_runs_that_must_not_resume_are_refused_with_a_message(tmp_path):
+    """Audit: a RAM run trained before the action fix (no LEFT) resumed silently with its
+    actions' meaning changed; published weights (make publish) crash-looped on target.pt."""
+    from dqn_core.trainer import NotResumable
+    from jobs.catalogue import SpecError
+    from jobs.submit import check_run_folder
+
+    spec = ram_spec(schedule__total_steps=600, checkpoint__dense_every_steps=300)
+    run = RunFolder.of(tmp_path, spec.name, spec.seed)
+    assert train(spec, run, should_stop=lambda step: step == 300).status == "stopped"
+    newest = ck.verify(run.checkpoint_dir(300))
+    state = ck.load_state(newest)
+    del state["action_map"]  # as every checkpoint written before the fix
+    ck.write_checkpoint(
+        run.checkpoint_dir(300),
+        300,
+        {n: ck.load_torch(newest, n) for n in ("model", "target", "optimizer", "torch_rng")},
+        {rel.removesuffix(".npy.zst"): ck.load_array(newest, rel.removesuffix(".npy.zst"))
+         for rel in newest.manifest["files"] if rel.endswith(".npy.zst")},
+        state,
+    )  # fmt: skip
+    with pytest.raises(SpecError, match="no LEFT"):
+        check_run_folder(spec, tmp_path)
+    with pytest.raises(NotResumable, match="no LEFT"):
+        train(spec, run)
+    export = RunFolder.of(tmp_path / "pub", spec.name, spec.seed)
+    ck.export_weights(ck.verify(run.checkpoint_dir(300)), export.checkpoint_dir(300))
+    with pytest.raises(SpecError, match="published weights"):
+        check_run_folder(spec, tmp_path / "pub")
