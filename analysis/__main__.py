@@ -200,6 +200,14 @@ def cmd_publish(args: argparse.Namespace) -> int:
     return 0
 
 
+def _protocol_args(p: argparse.ArgumentParser) -> None:
+    """EPISODES and MAX_EPISODE_STEPS, defaulting to the protocol's own (100 games, 27,000 steps)."""
+    from analysis.protocol import Protocol
+
+    p.add_argument("--episodes", default=str(Protocol.episodes))
+    p.add_argument("--max-episode-steps", default=str(Protocol.max_episode_steps))
+
+
 def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     parser = argparse.ArgumentParser(prog="python -m analysis", description=__doc__)
@@ -210,8 +218,7 @@ def main(argv: list[str] | None = None) -> int:
         p.add_argument("--seed", default=None)
         p.add_argument("--runs", default="runs")
         p.add_argument("--results", default="results")
-        p.add_argument("--episodes", default="100")
-        p.add_argument("--max-episode-steps", default="27000")
+        _protocol_args(p)
         p.add_argument("--cluster", default="auto")
         p.add_argument("--wait", action="store_true")
         p.set_defaults(fn=fn)
@@ -219,16 +226,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--exps", default="")
     p.add_argument("--by", default="lives")
     p.add_argument("--results", default="results")
-    p.add_argument("--episodes", default="100")
-    p.add_argument("--max-episode-steps", default="27000")
+    _protocol_args(p)
     p.set_defaults(fn=cmd_compare)
     p = sub.add_parser("publish")
     p.add_argument("--exps", default="")
     p.add_argument("--runs", default="runs")
     p.add_argument("--results", default="results")
     p.add_argument("--out", default="results/published")
-    p.add_argument("--episodes", default="100")
-    p.add_argument("--max-episode-steps", default="27000")
+    _protocol_args(p)
     p.set_defaults(fn=cmd_publish)
     args = parser.parse_args(argv)
     try:
