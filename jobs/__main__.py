@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import shlex
 import subprocess
 import sys
 from pathlib import Path
@@ -98,8 +99,10 @@ def cmd_submit(args: argparse.Namespace) -> int:
     for s in submitted:
         print(f"submitted {s.spec.name} seed {s.spec.seed} as {cluster} job {s.job.job_id}")
         print(f"  run folder: {s.run.root}")
+        runs_arg = "" if str(runs_root) == "runs" else f" RUNS={shlex.quote(str(runs_root))}"
         print(
-            f"  follow:     make logs EXP={s.spec.name} SEED={s.spec.seed}   (tail -f {s.job.paths.stdout})"
+            f"  follow:     make logs EXP={s.spec.name} SEED={s.spec.seed}{runs_arg}   "
+            f"(tail -f {s.job.paths.stdout})"
         )
     if cluster == "debug" or args.wait:
         return _wait(submitted)
