@@ -21,7 +21,7 @@ class UpdateStats:
 
     loss: torch.Tensor
     mean_q: torch.Tensor
-    td_abs: torch.Tensor  # |target - Q| per sample: prioritized replay's new priorities
+    td_abs: torch.Tensor | None  # |target - Q| per sample, for prioritized replay's priorities
 
 
 class DQNAgent:
@@ -107,7 +107,7 @@ class DQNAgent:
         loss.backward()
         nn.utils.clip_grad_norm_(self.online.parameters(), self.max_grad_norm)
         self.optimizer.step()
-        td_abs = (target - q).detach().abs()
+        td_abs = None if weights is None else (target - q).detach().abs()
         return UpdateStats(loss=loss.detach(), mean_q=q.detach().mean(), td_abs=td_abs)
 
     def next_value(self, next_obs: torch.Tensor) -> torch.Tensor:

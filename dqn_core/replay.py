@@ -21,7 +21,7 @@ A batch then carries its slots and importance weights (N P(i))^-beta over their 
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Literal
 
 import numpy as np
@@ -163,17 +163,7 @@ class ReplayBuffer:
         idx = self.sample_prioritized(batch_size, rng)
         probs = self.tree.leaves[idx] / self.tree.total
         weights = (self.size * probs) ** -beta
-        batch = self.batch_at(idx)
-        return Batch(
-            batch.obs,
-            batch.actions,
-            batch.rewards,
-            batch.next_obs,
-            batch.terminated,
-            batch.discounts,
-            slots=idx,
-            weights=(weights / weights.max()).astype(np.float32),
-        )
+        return replace(self.batch_at(idx), slots=idx, weights=(weights / weights.max()).astype(np.float32))
 
     def sample_prioritized(self, batch_size: int, rng: np.random.Generator) -> np.ndarray:
         """Stratified by priority mass: one draw in each of ``batch_size`` equal segments of the
@@ -199,24 +189,26 @@ class ReplayBuffer:
     def batch_at(self, idx: np.ndarray) -> Batch:
         """The transitions starting at slots ``idx`` (all must be valid)."""
         if self.n_step == 1:
-            return Batch(
-                obs=self.stacked(idx),
-                actions=self.actions[idx].astype(np.int64),
-                rewards=self.rewards[idx],
-                next_obs=self.stacked((idx + 1) % self.capacity),
-                terminated=self.terminated[idx],
+            rewards, terminated, nxt, discounts = (
+                self.rewards[idx],
+                self.terminated[idx],
+                (idx + 1) % self.capacity,
+                None,
             )
-        returns, terminated, nxt, discounts = self._n_step_returns(idx)
+        else:
+            rewards, terminated, nxt, discounts = self._n_step_returns(idx)
         return Batch(
             obs=self.stacked(idx),
             actions=self.actions[idx].astype(np.int64),
-            rewards=returns,
+            rewards=rewards,
             next_obs=self.stacked(nxt),
             terminated=terminated,
             discounts=discounts,
         )
 
-    def _n_step_returns(self, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def _n_step_returns(
+        self, idx: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
         """Per start slot: the discounted reward sum over up to ``n_step`` slots, whether it
         ended at a terminal, the slot of the observation to bootstrap from, and gamma^k."""
         returns = np.zeros(idx.shape, dtype=np.float64)

@@ -34,12 +34,9 @@ class SumTree:
         """Set the priorities of ``slots`` (repeats: the last one wins) and refresh the sums."""
         nodes = np.asarray(slots, dtype=np.int64) + self.leaves_at
         self.tree[nodes] = priorities
-        nodes = np.unique(nodes >> 1)
-        while nodes[0] >= 1:
-            self.tree[nodes] = self.tree[2 * nodes] + self.tree[2 * nodes + 1]
-            if nodes[0] == 1:
-                break
+        while nodes[0] > 1:  # every leaf is on one level, so the parents are too
             nodes = np.unique(nodes >> 1)
+            self.tree[nodes] = self.tree[2 * nodes] + self.tree[2 * nodes + 1]
 
     def update_one(self, slot: int, priority: float) -> None:
         """:meth:`update` for one slot, in plain Python (every stored transition calls it:

@@ -254,10 +254,14 @@ def _train(
 
             # learn
             if c.step >= max(sch.learning_starts, c.updates_resume_step) and c.step % sch.train_every == 0:
-                beta = beta_at(c.step, sch.total_steps, spec.replay.beta_start)
+                beta = (
+                    beta_at(c.step, sch.total_steps, spec.replay.beta_start)
+                    if replay.tree is not None
+                    else 1.0
+                )
                 batch = replay.sample(spec.replay.batch_size, rng, beta)
                 stats = agent.update(batch)
-                if batch.slots is not None:
+                if batch.slots is not None and stats.td_abs is not None:
                     replay.update_priorities(batch.slots, stats.td_abs.cpu().numpy())
                 c.updates += 1
                 loss_sum += stats.loss
