@@ -162,7 +162,10 @@ def _wait(submitted: list) -> int:
     return status
 
 
-GONE_GRACE_S = 90  # a job missing from squeue this long is gone (a requeue shows as PENDING)
+# A job squeue no longer lists is gone once its result file has had this long to appear; a
+# squeue that does not answer (the controller restarting) is waited out this much longer.
+GONE_GRACE_S = 10
+UNANSWERED_GRACE_S = 90
 
 
 def _slurm_result_comes(s) -> bool:
@@ -172,24 +175,26 @@ def _slurm_result_comes(s) -> bool:
     import time
 
     from jobs import ledger
-    from jobs.status import live_state
+    from jobs.status import slurm_state
 
-    info = {"cluster": "slurm", "job_id": str(s.job.job_id)}
-    gone_since: float | None = None
+    missing_since: float | None = None
     while not s.job.paths.result_pickle.exists():
-        if live_state(info) is None:
-            gone_since = gone_since or time.monotonic()
-            if time.monotonic() - gone_since > GONE_GRACE_S:
+        answered, state = slurm_state(str(s.job.job_id))
+        if state is None:
+            missing_since = missing_since or time.monotonic()
+            waited_s = time.monotonic() - missing_since
+            if waited_s > (GONE_GRACE_S if answered else UNANSWERED_GRACE_S):
                 last = ledger.summarize(ledger.read(s.run.ledger)).last or {}
                 seen = f"last ledger record: {last.get('event')} {last.get('cause') or ''}".strip()
+                what = "left the queue" if answered else f"has had no answer from squeue for {waited_s:.0f} s"
                 print(
-                    f"{s.spec.name} seed {s.spec.seed}: job {s.job.job_id} left the queue without a "
+                    f"{s.spec.name} seed {s.spec.seed}: job {s.job.job_id} {what} without a "
                     f"result ({seen}); see make status and {s.job.paths.stderr}",
                     file=sys.stderr,
                 )
                 return False
         else:
-            gone_since = None
+            missing_since = None
         time.sleep(2)
     return True
 

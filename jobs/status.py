@@ -88,15 +88,24 @@ def live_state(info: dict[str, Any] | None) -> str | None:
             return None  # gone, or its PID now belongs to another process
         return "RUNNING"
     if info["cluster"] == "slurm":
-        try:
-            out = subprocess.run(
-                ["squeue", "-h", "-j", job_id, "-o", "%T"], capture_output=True, text=True, timeout=30
-            )
-        except (OSError, subprocess.TimeoutExpired):
-            return None
-        states = out.stdout.split()
-        return states[0] if states else None
+        return slurm_state(job_id)[1]
     return None
+
+
+def slurm_state(job_id: str) -> tuple[bool, str | None]:
+    """(whether squeue answered, the job's state or None when it is not in the queue). squeue
+    answers an id it no longer holds with "Invalid job id"; a controller that cannot be
+    reached, or a time-out, is no answer: the caller must not take it for a job gone."""
+    try:
+        out = subprocess.run(
+            ["squeue", "-h", "-j", job_id, "-o", "%T"], capture_output=True, text=True, timeout=30
+        )
+    except (OSError, subprocess.TimeoutExpired):
+        return False, None
+    states = out.stdout.split()
+    if states:
+        return True, states[0]
+    return out.returncode == 0 or "Invalid job id" in out.stderr, None
 
 
 def run_status(run: RunFolder) -> RunStatus | None:

@@ -48,6 +48,8 @@ JobRequeue=1
 ReturnToService=2
 MpiDefault=none
 SchedulerType=sched/backfill
+# a requeued job waits for the next scheduling pass: every 2 s, not the 30 s / 60 s defaults
+SchedulerParameters=bf_interval=2,sched_interval=2
 SlurmctldPidFile=/run/slurmctld.pid
 SlurmdPidFile=/run/slurmd.pid
 StateSaveLocation=/var/spool/slurmctld

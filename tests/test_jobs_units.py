@@ -135,6 +135,27 @@ def test_status_of_torn_files_is_unreadable_not_a_crash(tmp_path):
     assert s is not None and s.state == "unreadable"
 
 
+@pytest.mark.parametrize(
+    "stdout, stderr, rc, expected",
+    [
+        ("RUNNING\n", "", 0, (True, "RUNNING")),
+        ("", "", 0, (True, None)),  # finished, still in the controller's memory
+        ("", "slurm_load_jobs error: Invalid job id specified", 1, (True, None)),  # purged
+        ("", "slurm_load_jobs error: Unable to contact slurm controller", 1, (False, None)),
+    ],
+)
+def test_slurm_state_tells_a_job_gone_from_a_squeue_that_did_not_answer(
+    tmp_path, monkeypatch, stdout, stderr, rc, expected
+):
+    """``make submit WAIT=1`` gives up on a gone job after a short grace, but waits out a
+    controller that cannot be reached: the two must not look alike."""
+    fake = tmp_path / "squeue"
+    fake.write_text(f"#!/bin/sh\nprintf '%s' '{stdout}'\nprintf '%s' '{stderr}' >&2\nexit {rc}\n")
+    fake.chmod(0o755)
+    monkeypatch.setenv("PATH", f"{tmp_path}:{os.environ['PATH']}")
+    assert status.slurm_state("42") == expected
+
+
 # -- the sbatch parameters (golden values) ----------------------------------------------------
 def test_make_executor_writes_the_sbatch_lines_the_spec_asks_for(tmp_path):
     spec = small_spec(

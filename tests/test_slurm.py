@@ -195,4 +195,4 @@ def test_wait_returns_when_the_job_dies_without_a_result(tmp_path):
     t = time.monotonic()
     _, err = waiter.communicate(timeout=300)
     assert waiter.returncode == 1 and "left the queue without a result" in err, err
-    assert time.monotonic() - t < 240
+    assert time.monotonic() - t < 60  # squeue answered: a short grace, not the 90 s for no answer
