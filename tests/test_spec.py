@@ -260,6 +260,7 @@ def _flat(d: dict, prefix: str = "") -> dict:
         ("image-noisy", {"agent.noisy"}),
         ("image-prioritized", {"replay.prioritized", "agent.learning_rate"}),
         ("image-50k-buffer-lr2.5e-4", {"agent.learning_rate"}),
+        ("ram-50k-buffer-lr6.25e-5", {"agent.learning_rate", "agent.adam_eps"}),
         (
             "image-rainbow-lite",
             {
@@ -271,6 +272,7 @@ def _flat(d: dict, prefix: str = "") -> dict:
     ],
 )  # fmt: skip
 def test_each_option_experiment_differs_from_the_paper_agent_only_where_it_says(name, differs):
-    base = _flat(load_experiment("image-50k-buffer").model_dump())
+    paper_agent = "ram-50k-buffer" if name.startswith("ram-") else "image-50k-buffer"
+    base = _flat(load_experiment(paper_agent).model_dump())
     mine = _flat(load_experiment(name).model_dump())
     assert {k for k in base if base[k] != mine[k]} == differs | {"name"}
