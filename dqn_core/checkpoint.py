@@ -4,8 +4,8 @@ A checkpoint is a folder written under a temporary name (``.tmp-...``, which no 
 each file fsynced, committed by ``manifest.json`` (sha256 and size of every file) written last,
 then renamed to ``step-<10 digits>``. Readers take the newest folder whose manifest verifies.
 Everything loads without pickle: torch files hold plain state dicts (``weights_only=True``),
-arrays are .npy streamed through zstd (``.npy.zst``; a full 1M-frame replay shrinks from 7 GB
-to well under 1 GB), the rest is JSON. Older checkpoints' plain ``.npy`` files still load.
+arrays are .npy streamed through zstd (``.npy.zst``, :mod:`dqn_core.codec`), the rest is JSON.
+Older checkpoints' plain ``.npy`` files still load.
 """
 
 from __future__ import annotations
@@ -22,9 +22,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import pyarrow as pa
 import torch
 
+from dqn_core import codec
 from dqn_core.run_folder import CHECKPOINT_PREFIX
 
 log = logging.getLogger(__name__)
@@ -34,9 +34,6 @@ FORMAT_VERSION = 1
 # what a manifest of export_weights says: weights to evaluate, not a checkpoint to resume
 WEIGHTS_EXPORT = "weights-export"
 _TMP_PREFIX = ".tmp-"
-_ARRAY_SUFFIX = ".npy.zst"
-_CODEC = "zstd"  # Arrow's streaming zstd (level 1): ~2 GB/s each way on Breakout frames here
-_CHUNK_BYTES = 64 << 20
 
 
 class CheckpointError(Exception):
@@ -92,8 +89,7 @@ def _write_file(path: Path, payload: bytes | np.ndarray) -> dict[str, Any]:
     with open(path, "wb") as raw:
         f = _HashingFile(raw)
         if isinstance(payload, np.ndarray):
-            with pa.CompressedOutputStream(pa.PythonFile(f, mode="w"), _CODEC) as z:
-                np.lib.format.write_array(z, np.ascontiguousarray(payload), allow_pickle=False)
+            codec.write_array(f, payload)  # type: ignore[arg-type]
         else:
             f.write(payload)
         raw.flush()
@@ -138,7 +134,7 @@ def write_checkpoint(
         for name, obj in torch_files.items():
             files[f"{name}.pt"] = _write_file(tmp / f"{name}.pt", _torch_bytes(obj))
         for rel, arr in arrays.items():
-            files[rel + _ARRAY_SUFFIX] = _write_file(tmp / (rel + _ARRAY_SUFFIX), arr)
+            files[rel + codec.SUFFIX] = _write_file(tmp / (rel + codec.SUFFIX), arr)
         files["state.json"] = _write_file(tmp / "state.json", json.dumps(state).encode())
         has_replay = any(k.startswith("replay/") for k in files)
         manifest = {"format": FORMAT_VERSION, "step": step, "has_replay": has_replay, "files": files}
@@ -271,41 +267,19 @@ def load_torch(ckpt: Checkpoint, name: str, device: torch.device | str = "cpu") 
 def load_array(ckpt: Checkpoint, rel: str, out: np.ndarray | None = None) -> np.ndarray:
     """The array saved as ``rel``. With ``out`` it is decompressed straight into ``out`` (whose
     shape and dtype must match), so a 7 GB replay is never held twice."""
-    if f"{rel}.npy" in ckpt.manifest["files"]:  # written before compression came in
-        arr = np.load(ckpt.path / f"{rel}.npy", allow_pickle=False)
-        if out is None:
-            return arr
-        _check_like(ckpt, rel, arr.shape, arr.dtype, out)
-        out[...] = arr
-        return out
-    path = ckpt.path / (rel + _ARRAY_SUFFIX)
-    with pa.CompressedInputStream(pa.OSFile(str(path)), _CODEC) as z:
-        version = np.lib.format.read_magic(z)
-        read_header = (
-            np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
-        )
-        shape, fortran_order, dtype = read_header(z)
-        if fortran_order:
-            raise CheckpointError(f"{ckpt.path}: {rel} is Fortran-ordered; this writer never does that")
-        if out is None:
-            out = np.empty(shape, dtype)
-        _check_like(ckpt, rel, shape, dtype, out)
-        flat = memoryview(out.reshape(-1).view(np.uint8))
-        pos = 0
-        while pos < len(flat):
-            n = z.readinto(flat[pos : pos + _CHUNK_BYTES])
-            if n == 0:
-                raise CheckpointError(f"{ckpt.path}: {rel} ends after {pos} of {len(flat)} bytes")
-            pos += n
-    return out
-
-
-def _check_like(ckpt: Checkpoint, rel: str, shape: tuple[int, ...], dtype: np.dtype, out: np.ndarray) -> None:
-    if tuple(shape) != out.shape or np.dtype(dtype) != out.dtype or not out.flags.c_contiguous:
+    try:
+        if f"{rel}.npy" in ckpt.manifest["files"]:  # written before compression came in
+            arr = np.load(ckpt.path / f"{rel}.npy", allow_pickle=False)
+            if out is None:
+                return arr
+            codec.check_like(arr.shape, arr.dtype, out)
+            out[...] = arr
+            return out
+        return codec.read_array(ckpt.path / (rel + codec.SUFFIX), out)
+    except codec.CodecError as e:
         raise CheckpointError(
-            f"{ckpt.path}: {rel} holds {tuple(shape)} {np.dtype(dtype)}, but this run expects "
-            f"{out.shape} {out.dtype} (was the spec changed since the checkpoint was written?)"
-        )
+            f"{ckpt.path}: {rel} {e} (was the spec changed since the checkpoint was written?)"
+        ) from e
 
 
 def load_state(ckpt: Checkpoint) -> dict[str, Any]:
