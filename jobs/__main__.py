@@ -85,17 +85,18 @@ def cmd_submit(args: argparse.Namespace) -> int:
     specs = [load_experiment(args.exp, seed, overrides) for seed in seeds]
     for spec in specs:
         sub.check_cluster_fit(spec, cluster, runs_root)
-    pending = []
+    pending, pending_runs = [], []
     for spec in specs:
         run, finished = sub.check_run_folder(spec, runs_root)
         if finished:
             print(f"{spec.name} seed {spec.seed}: already finished ({run.root}); nothing to do")
         else:
             pending.append(spec)
+            pending_runs.append(run)
     if not pending:
         return 0
     _refuse_if_running(pending, runs_root)
-    submitted = sub.submit(pending, runs_root, cluster)
+    submitted = sub.submit(pending, pending_runs, runs_root, cluster)
     for s in submitted:
         print(f"submitted {s.spec.name} seed {s.spec.seed} as {cluster} job {s.job.job_id}")
         print(f"  run folder: {s.run.root}")

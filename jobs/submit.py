@@ -257,9 +257,11 @@ def _topmost_missing(path: Path) -> Path:
     return path
 
 
-def submit(specs: list[ExperimentSpec], runs_root: Path, cluster: str) -> list[Submitted]:
-    """Write each run's spec.json, then submit all runs (one job array when several)."""
-    runs = [check_run_folder(spec, runs_root)[0] for spec in specs]
+def submit(
+    specs: list[ExperimentSpec], runs: list[RunFolder], runs_root: Path, cluster: str
+) -> list[Submitted]:
+    """Write each run's spec.json, then submit all runs (one job array when several). ``runs``:
+    each spec's run folder, as :func:`check_run_folder` accepted it."""
     # one submitit folder per submission: a job array shares it
     logs = runs[0].logs if len(runs) == 1 else experiment_logs(runs_root, specs[0].name, "array")
     executor = make_executor(specs[0], cluster, logs / "%j")
