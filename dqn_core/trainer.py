@@ -325,6 +325,11 @@ def _train(
     return TrainOutcome(outcome, c.step)
 
 
+# The checkpoint file of each part of DQNAgent.state_dict(): model.pt (the online network) is
+# what the analysis, make publish and users' own loops read.
+AGENT_FILES = {"online": "model", "target": "target", "optimizer": "optimizer"}
+
+
 def save(run: RunFolder, c: Counters, obs: np.ndarray, pieces: Pieces, keep_replay_last: int) -> None:
     """A full checkpoint at ``c.step``: weights, optimizer, replay, every RNG, env, counters."""
     agent = pieces.agent
@@ -344,9 +349,7 @@ def save(run: RunFolder, c: Counters, obs: np.ndarray, pieces: Pieces, keep_repl
         run.checkpoint_dir(c.step),
         c.step,
         {
-            "model": agent.online.state_dict(),
-            "target": agent.target.state_dict(),
-            "optimizer": agent.optimizer.state_dict(),
+            **{AGENT_FILES[part]: v for part, v in agent.state_dict().items()},
             "torch_rng": torch_rng,
         },
         arrays,
@@ -384,10 +387,9 @@ def restore(
     false); returns the counters and current obs."""
     refuse_unresumable(ckpt, pieces.env)
     agent = pieces.agent
-    dev = agent.device
-    agent.online.load_state_dict(ckpt_io.load_torch(ckpt, "model", dev))
-    agent.target.load_state_dict(ckpt_io.load_torch(ckpt, "target", dev))
-    agent.optimizer.load_state_dict(ckpt_io.load_torch(ckpt, "optimizer", dev))
+    agent.load_state_dict(
+        {part: ckpt_io.load_torch(ckpt, name, agent.device) for part, name in AGENT_FILES.items()}
+    )
     torch_rng = ckpt_io.load_torch(ckpt, "torch_rng")
     torch.set_rng_state(torch_rng["cpu"])
     if "cuda" in torch_rng and torch.cuda.is_available():
