@@ -13,10 +13,14 @@ purpose to show that the check fails for a broken learner.
 from __future__ import annotations
 
 import argparse
+import logging
+import multiprocessing
+import os
 import statistics
 import tempfile
 import time
 from collections.abc import Iterator
+from concurrent.futures import ProcessPoolExecutor
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -43,6 +47,7 @@ class SeedScore:
     precision: str
     by_step: dict[int, float]  # checkpoint step -> mean greedy return over EVAL_GAMES
     wall_s: float
+    log: str = ""  # what the trainer logged (it names the precision it trained in)
 
     @property
     def best(self) -> float:
@@ -88,12 +93,56 @@ def train_and_score(seed: int, precision: str, root: Path, overrides: tuple[str,
     return SeedScore(seed, precision, by_step, wall_s)
 
 
-def study(seeds: list[int], precision: str, root: Path, overrides: tuple[str, ...] = ()) -> list[SeedScore]:
-    return [train_and_score(s, precision, root / f"{precision}-{s}", overrides) for s in seeds]
+class _Lines(logging.Handler):
+    """Keeps the messages logged in a worker, to return with its score."""
+
+    def __init__(self) -> None:
+        super().__init__(logging.INFO)
+        self.lines: list[str] = []
+
+    def emit(self, record: logging.LogRecord) -> None:
+        self.lines.append(self.format(record))
+
+
+def _train_and_score_here(
+    seed: int, precision: str, root: Path, overrides: tuple[str, ...], mutant_name: str
+) -> SeedScore:
+    """One seed, in a worker process of its own (it patches the process): bf16 forced on (the
+    learning test measures it on every CPU), the mutant applied, the trainer's log kept."""
+    machine.bf16_native = lambda device: True
+    lines = _Lines()
+    logging.getLogger("dqn_core").addHandler(lines)
+    logging.getLogger("dqn_core").setLevel(logging.INFO)
+    with mutant(mutant_name):
+        score = train_and_score(seed, precision, root, overrides)
+    return SeedScore(score.seed, score.precision, score.by_step, score.wall_s, "\n".join(lines.lines))
+
+
+def study(
+    seeds: list[int],
+    precision: str,
+    root: Path,
+    overrides: tuple[str, ...] = (),
+    mutant_name: str = "none",
+    workers: int | None = None,
+) -> list[SeedScore]:
+    """Every seed trained and scored, ``workers`` at a time (default: one per usable core; the
+    cartpole experiment trains on one thread). Always in worker processes, each a fresh
+    interpreter (spawn, not fork: a forked torch thread pool can hang): what a worker patches
+    stays there, and what it needs comes as arguments. A script that calls this needs the
+    ``if __name__ == "__main__"`` guard that spawn asks for."""
+    if workers is not None and workers < 1:
+        raise ValueError(f"workers must be at least 1, got {workers}")
+    workers = workers or min(len(seeds), len(os.sched_getaffinity(0)))
+    jobs = [(s, precision, root / f"{precision}-{s}", overrides, mutant_name) for s in seeds]
+    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+        return list(pool.map(_train_and_score_here, *zip(*jobs, strict=True)))
 
 
 def median_best(scores: list[SeedScore]) -> float:
-    return statistics.median(s.best for s in scores)
+    """The seeds' lower median of their best checkpoints: with four seeds, three must reach a
+    bar (a plain median of four would pass with two, the mean of the middle pair)."""
+    return statistics.median_low(s.best for s in scores)
 
 
 @contextmanager
@@ -122,21 +171,24 @@ def mutant(name: str) -> Iterator[None]:
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--seeds", default="0-2", help="e.g. 0-4 or 0,3,7")
+    p.add_argument("--seeds", default="0-3", help="e.g. 0-4 or 0,3,7 (the learning test: 0-3)")
     p.add_argument("--precision", default="fp32,bf16", help="fp32, bf16 or both (comma-separated)")
     p.add_argument("--mutant", default="none", choices=MUTANTS)
     p.add_argument("--overrides", default="", help="dotted overrides of the cartpole spec, for tuning")
+    p.add_argument("--workers", type=int, default=None, help="seeds trained at once (default: one per core)")
     a = p.parse_args()
+    if a.workers is not None and a.workers < 1:
+        p.error(f"--workers: at least 1, got {a.workers}")
     from jobs.__main__ import parse_seeds
 
     seeds = parse_seeds(a.seeds)
     flags = machine.cpu_flags() & {"amx_bf16", "avx512_bf16", "avx2"}
     print(f"CPU: {machine.cpu_info('model name')} ({', '.join(sorted(flags)) or 'no listed flags'})")
-    # bf16 forced on, as in the learning test, so it is measured even on CPUs without bf16 units
-    machine.bf16_native = lambda device: True
-    with tempfile.TemporaryDirectory() as tmp, mutant(a.mutant):
+    # bf16 is forced on in the workers, as in the learning test, so it is measured even on CPUs
+    # without bf16 units
+    with tempfile.TemporaryDirectory() as tmp:
         for precision in a.precision.split(","):
-            scores = study(seeds, precision, Path(tmp), tuple(a.overrides.split()))
+            scores = study(seeds, precision, Path(tmp), tuple(a.overrides.split()), a.mutant, a.workers)
             for s in scores:
                 steps = " ".join(f"{v:.0f}" for _, v in sorted(s.by_step.items()))
                 print(
@@ -144,7 +196,7 @@ def main() -> None:
                     f"({s.wall_s:.0f} s) by checkpoint: {steps}"
                 )
             print(
-                f"{a.mutant} {precision}: median best {median_best(scores):.1f}, "
+                f"{a.mutant} {precision}: lower median best {median_best(scores):.1f}, "
                 f"bests {sorted(round(s.best, 1) for s in scores)}, "
                 f"finals {sorted(round(s.final, 1) for s in scores)}"
             )

@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -46,52 +47,82 @@ def probe_states(run: Path, spec: ExperimentSpec, count: int) -> tuple[np.ndarra
 
 def dead_share(out: torch.Tensor) -> float:
     """The share of a layer's units (features, or conv channels) positive on no state anywhere."""
-    alive = (out > 0).transpose(0, 1).flatten(1).any(1)
-    return float((~alive).float().mean())
+    return float((~alive_units(out)).float().mean())
 
 
-def probe(net: torch.nn.Module, states: torch.Tensor) -> dict[str, object]:
+def alive_units(out: torch.Tensor) -> torch.Tensor:
+    """Per unit of a layer's output (B, units, ...): positive on some state, somewhere."""
+    return (out > 0).transpose(0, 1).flatten(1).any(1)
+
+
+def probe(net: torch.nn.Module, states: torch.Tensor, batch: int = 500) -> dict[str, Any]:
+    """The measures over ``states``, ``batch`` at a time (an image layer's outputs for 5,000
+    states would take half a gigabyte at once)."""
+    alive: list[torch.Tensor] = []
     outputs: list[torch.Tensor] = []
     hooks = [
-        m.register_forward_hook(lambda _m, _i, out: outputs.append(out))
+        m.register_forward_hook(lambda _m, _i, out: outputs.append(alive_units(out)))
         for m in net.modules()
         if isinstance(m, torch.nn.ReLU)
     ]
-    with torch.no_grad():
-        q = net(states).float()
-    for h in hooks:
-        h.remove()
-    dead = [dead_share(o) for o in outputs]
+    qs = []
+    try:
+        with torch.no_grad():
+            for chunk in states.split(batch):
+                outputs.clear()
+                qs.append(net(chunk).float())
+                alive = outputs[:] if not alive else [a | o for a, o in zip(alive, outputs, strict=True)]
+    finally:
+        for h in hooks:
+            h.remove()
+    q = torch.cat(qs)
     return {
         "q_mean": q.mean().item(),
         "q_spread": (q.max(1).values - q.min(1).values).mean().item(),
         "greedy_share": (torch.bincount(q.argmax(1), minlength=q.shape[1]) / len(q)).tolist(),
-        "dead_units": dead,
+        "dead_units": [float((~a).float().mean()) for a in alive],
     }
+
+
+def _positive(text: str) -> int:
+    n = int(text)
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"at least 1, got {n}")
+    return n
 
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("run", type=Path, help="a run folder (RUNS/<experiment>/seed-<n>)")
-    p.add_argument("--states", type=int, default=5000)
+    p.add_argument("--states", type=_positive, default=5000, help="replay states to probe on")
     p.add_argument("--checkpoints", nargs="*", help="step-* names (default: every committed one)")
     a = p.parse_args()
-    spec = ExperimentSpec.model_validate(json.loads((a.run / "spec.json").read_text()))
-    observations, num_actions = probe_states(a.run, spec, a.states)
-    states = torch.as_tensor(observations)
-    names = a.checkpoints or [d.name for d in ck.committed_dirs(a.run / "checkpoints")]
-    for name in sorted(names):
-        c = ck.verify(a.run / "checkpoints" / name, deep=False)
-        net = trainer.build_network(spec, num_actions, tuple(states.shape[1:]))
-        net.load_state_dict(ck.load_torch(c, "model"))
-        net.eval()
-        r = probe(net, states)
-        share = " ".join(f"{s:.2f}" for s in r["greedy_share"])  # type: ignore[union-attr]
-        dead = " ".join(f"{d:.1%}" for d in r["dead_units"])  # type: ignore[union-attr]
-        print(
-            f"{name}: Q mean {r['q_mean']:.3f}, spread over actions {r['q_spread']:.4f}, "
-            f"greedy share {share}, dead ReLU units by layer {dead}"
+    if not (a.run / "spec.json").is_file():
+        p.error(f"{a.run}: not a run folder (no spec.json); give RUNS/<experiment>/seed-<n>")
+    committed = {d.name: d for d in ck.committed_dirs(a.run / "checkpoints")}
+    unknown = sorted(set(a.checkpoints or ()) - committed.keys())
+    if unknown:
+        p.error(
+            f"--checkpoints: {', '.join(unknown)} not in {a.run}/checkpoints ({', '.join(sorted(committed))})"
         )
+    try:
+        spec = ExperimentSpec.model_validate(json.loads((a.run / "spec.json").read_text()))
+        observations, num_actions = probe_states(a.run, spec, a.states)
+        states = torch.as_tensor(observations)
+        for name in sorted(a.checkpoints or committed):
+            c = ck.verify(committed[name], deep=False)
+            net = trainer.build_network(spec, num_actions, tuple(states.shape[1:]))
+            net.load_state_dict(ck.load_torch(c, "model"))
+            net.eval()
+            r = probe(net, states)
+            share = " ".join(f"{s:.2f}" for s in r["greedy_share"])
+            dead = " ".join(f"{d:.1%}" for d in r["dead_units"])
+            print(
+                f"{name}: Q mean {r['q_mean']:.3f}, spread over actions {r['q_spread']:.4f}, "
+                f"greedy share {share}, dead ReLU units by layer {dead}"
+            )
+    except (ck.CheckpointError, OSError, ValueError) as e:
+        raise SystemExit(f"q_probe: {e}") from None
 
 
 if __name__ == "__main__":

@@ -277,9 +277,7 @@ def load_array(ckpt: Checkpoint, rel: str, out: np.ndarray | None = None) -> np.
             return out
         return codec.read_array(ckpt.path / (rel + codec.SUFFIX), out)
     except codec.CodecError as e:
-        raise CheckpointError(
-            f"{ckpt.path}: {rel} {e} (was the spec changed since the checkpoint was written?)"
-        ) from e
+        raise CheckpointError(f"{ckpt.path}: {rel} {e}") from e
 
 
 def load_state(ckpt: Checkpoint) -> dict[str, Any]:

@@ -31,13 +31,21 @@ def check_like(shape: tuple[int, ...], dtype: np.dtype, out: np.ndarray) -> None
     """Raise :class:`CodecError` unless an array of ``shape`` and ``dtype`` fits ``out`` as is."""
     if tuple(shape) != out.shape or np.dtype(dtype) != out.dtype or not out.flags.c_contiguous:
         raise CodecError(
-            f"holds {tuple(shape)} {np.dtype(dtype)}, but this run expects {out.shape} {out.dtype}"
+            f"holds {tuple(shape)} {np.dtype(dtype)}, but this run expects {out.shape} {out.dtype} "
+            "(was the spec changed since it was written?)"
         )
 
 
 def read_array(path: Path, out: np.ndarray | None = None) -> np.ndarray:
     """The array streamed in ``path``; with ``out`` decompressed straight into it (its shape
     and dtype must match, else :class:`CodecError` says what the stream holds)."""
+    try:
+        return _read(path, out)
+    except (pa.ArrowException, OSError) as e:  # a truncated or garbled stream
+        raise CodecError(f"is not a whole zstd stream ({e})") from e
+
+
+def _read(path: Path, out: np.ndarray | None) -> np.ndarray:
     with pa.CompressedInputStream(pa.OSFile(str(path)), _CODEC) as z:
         version = np.lib.format.read_magic(z)
         read_header = (

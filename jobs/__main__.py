@@ -7,6 +7,7 @@ status 2, with nothing written or submitted.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import shlex
 import subprocess
@@ -163,9 +164,10 @@ def _wait(submitted: list) -> int:
     return status
 
 
-# A job squeue no longer lists is gone once its result file has had this long to appear; a
-# squeue that does not answer (the controller restarting) is waited out this much longer.
-GONE_GRACE_S = 10
+# A job squeue no longer lists is gone once its result file has had GONE_GRACE_S to appear,
+# or UNANSWERED_GRACE_S where the ledger says the attempt finished (a shared filesystem may
+# show the compute node's file late) or squeue gives no answer (a controller restarting).
+GONE_GRACE_S = 15
 UNANSWERED_GRACE_S = 90
 
 
@@ -178,14 +180,24 @@ def _slurm_result_comes(s) -> bool:
     from jobs import ledger
     from jobs.status import slurm_state
 
-    missing_since: float | None = None
-    while not s.job.paths.result_pickle.exists():
+    missing: tuple[bool, float] | None = None  # (squeue answered, since when)
+    result = s.job.paths.result_pickle
+    while not result.exists():
         answered, state = slurm_state(str(s.job.job_id))
-        if state is None:
-            missing_since = missing_since or time.monotonic()
-            waited_s = time.monotonic() - missing_since
-            if waited_s > (GONE_GRACE_S if answered else UNANSWERED_GRACE_S):
-                last = ledger.summarize(ledger.read(s.run.ledger)).last or {}
+        if state is not None:
+            missing = None
+        else:
+            if missing is None or missing[0] != answered:  # a new kind of answer: time it anew
+                missing = (answered, time.monotonic())
+            waited_s = time.monotonic() - missing[1]
+            last = ledger.summarize(ledger.read(s.run.ledger)).last or {}
+            finished = last.get("event") == "end" and last.get("cause") == "finished"
+            grace_s = GONE_GRACE_S if answered and not finished else UNANSWERED_GRACE_S
+            if waited_s > grace_s:
+                with contextlib.suppress(OSError):
+                    os.listdir(result.parent)  # on NFS: revalidate the folder before the last look
+                if result.exists():
+                    break
                 seen = f"last ledger record: {last.get('event')} {last.get('cause') or ''}".strip()
                 what = "left the queue" if answered else f"has had no answer from squeue for {waited_s:.0f} s"
                 print(
@@ -194,8 +206,6 @@ def _slurm_result_comes(s) -> bool:
                     file=sys.stderr,
                 )
                 return False
-        else:
-            missing_since = None
         time.sleep(2)
     return True
 

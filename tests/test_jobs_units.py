@@ -156,6 +156,61 @@ def test_slurm_state_tells_a_job_gone_from_a_squeue_that_did_not_answer(
     assert status.slurm_state("42") == expected
 
 
+def _waiting_on(tmp_path, monkeypatch, answers, result_at_s=None, finished=False):
+    """Run WAIT=1's wait loop on a fake clock: squeue answers ``answers(t)``; the result file
+    appears at ``result_at_s``. Returns (what the wait said, the fake seconds it took)."""
+    import time
+    from types import SimpleNamespace
+
+    from jobs import __main__ as cli
+
+    result = tmp_path / "result.pkl"
+    run = SimpleNamespace(ledger=tmp_path / "attempts.jsonl")
+    ledger.record_submit(run.ledger, "7", "slurm")
+    attempt = ledger.start_attempt(run.ledger, "7")
+    if finished:
+        ledger.end_attempt(run.ledger, attempt, "finished", 100)
+    now = [0.0]
+
+    def sleep(dt):
+        now[0] += dt
+        if result_at_s is not None and now[0] >= result_at_s:
+            result.write_bytes(b"x")
+
+    monkeypatch.setattr(time, "monotonic", lambda: now[0])
+    monkeypatch.setattr(time, "sleep", sleep)
+    monkeypatch.setattr(status, "slurm_state", lambda job_id: answers(now[0]))
+    job = SimpleNamespace(job_id="7", paths=SimpleNamespace(result_pickle=result, stderr="err.log"))
+    s = SimpleNamespace(job=job, run=run, spec=SimpleNamespace(name="smoke-ram", seed=0))
+    return cli._slurm_result_comes(s), now[0]
+
+
+def test_wait_gives_up_soon_on_a_job_squeue_says_is_gone(tmp_path, monkeypatch, capsys):
+    came, waited_s = _waiting_on(tmp_path, monkeypatch, lambda t: (True, None))
+    assert not came and 15 <= waited_s <= 20
+    assert "left the queue without a result" in capsys.readouterr().err
+
+
+def test_wait_gives_a_finished_attempt_time_for_its_result_to_show(tmp_path, monkeypatch):
+    """A shared filesystem can show the compute node's result file late: when the ledger says
+    the attempt finished, the wait gives it the long grace, and the result then counts."""
+    came, waited_s = _waiting_on(tmp_path, monkeypatch, lambda t: (True, None), result_at_s=40, finished=True)
+    assert came and 40 <= waited_s < 45
+
+
+def test_wait_times_each_kind_of_answer_anew(tmp_path, monkeypatch, capsys):
+    """60 s of no answer, then "gone": the short grace starts at the first answer."""
+    came, waited_s = _waiting_on(tmp_path, monkeypatch, lambda t: (t >= 60, None))
+    assert not came and 75 <= waited_s <= 80
+    assert "left the queue" in capsys.readouterr().err
+
+
+def test_wait_on_a_squeue_that_never_answers_ends_after_the_long_grace(tmp_path, monkeypatch, capsys):
+    came, waited_s = _waiting_on(tmp_path, monkeypatch, lambda t: (False, None))
+    assert not came and 90 <= waited_s <= 95
+    assert "no answer from squeue" in capsys.readouterr().err
+
+
 # -- the sbatch parameters (golden values) ----------------------------------------------------
 def test_make_executor_writes_the_sbatch_lines_the_spec_asks_for(tmp_path):
     spec = small_spec(
