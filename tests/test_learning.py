@@ -63,4 +63,6 @@ def test_each_agent_option_solves_cartpole(tmp_path, option):
     scores = learning.study(SEEDS, "fp32", tmp_path, tuple(option.split()))
     bests = [s.best for s in scores]
     print(f"{option}: best per seed {bests}")
+    for s in scores:
+        print(f"  seed {s.seed}: by checkpoint step {s.by_step}")
     assert learning.median_best(scores) >= learning.SOLVED_RETURN, bests
