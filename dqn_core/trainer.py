@@ -1,6 +1,6 @@
 """``train(spec, run)``: build the pieces, resume from the newest checkpoint, run the loop.
 
-One training step reads top to bottom in :func:`train`: act, step the env, store, update,
+One training step reads top to bottom in :func:`_train`: act, step the env, store, update,
 sync, log, checkpoint. The trainer alone owns the run folder's checkpoints and metrics.
 """
 
@@ -20,8 +20,8 @@ import numpy as np
 import torch
 
 from dqn_core import checkpoint as ckpt_io
-from dqn_core.agent import DQNAgent
-from dqn_core.envs import ACTION_MAP, BreakoutEnv, CartPoleEnv, make_env
+from dqn_core.agent import DQNAgent, UpdateStats
+from dqn_core.envs import ACTION_MAP, BreakoutEnv, CartPoleEnv, StepResult, make_env
 from dqn_core.machine import keep_freed_memory, pick_device, precision_for, usable_threads
 from dqn_core.metrics import MetricsLog, atomic_write_text, format_duration
 from dqn_core.networks import build_q_network
@@ -165,48 +165,15 @@ def _train(
     if not run.spec_path.exists():  # the job layer writes it first; a direct call writes it here
         atomic_write_text(run.spec_path, spec.to_json())
     ckpt_io.clean_temporaries(run.checkpoints)
-
     pieces = build(spec, device)
     env, agent, replay, rng = pieces.env, pieces.agent, pieces.replay, pieces.rng
-    latest = ckpt_io.latest_verified(run.checkpoints, need_replay=True)
-    if latest is None:  # every replay lost or corrupt: the newest whole weights beat step 0
-        latest = ckpt_io.latest_verified(run.checkpoints, need_replay=False)
-    if latest is not None and latest.step >= sch.total_steps:
-        log.info("run already finished: %s holds step %d of %d", latest.path, latest.step, sch.total_steps)
-        return TrainOutcome("already_finished", latest.step)
-    if latest is not None and latest.has_replay:
-        c, obs = restore(latest, pieces)
-        log.info("resumed from %s at step %d", latest.path.name, c.step)
-    elif latest is not None:
-        c, _ = restore(latest, pieces, with_replay=False)
-        # the replay is empty: a new game starts it, and acting with the restored network at
-        # the scheduled epsilon refills it before any update
-        obs = env.reset()
-        c.game_start, c.life_return, c.game_return, c.game_steps = True, 0.0, 0.0, 0
-        refill = max(sch.learning_starts, spec.replay.batch_size)
-        c.updates_resume_step = c.step + refill
-        log.warning(
-            "no checkpoint with a whole replay: resumed from the weights of %s at step %d; "
-            "acting %d steps to refill the replay before updates resume",
-            latest.path.name,
-            c.step,
-            refill,
-        )
-    else:
-        c, obs = Counters(), env.reset()
-        log.info("starting seed %d in %s on %s (%s)", spec.seed, run.root, device, agent.precision)
-
+    started = _start(spec, run, pieces)
+    if isinstance(started, TrainOutcome):
+        return started
+    c, obs = started
     metrics = MetricsLog(run.metrics_jsonl, run.tensorboard, resume_step=c.step)
-    bar = _progress_bar(progress_bar, c.step, sch.total_steps)
-    recent_games: deque[float] = deque(maxlen=100)
-    loss_sum = torch.zeros((), device=device)
-    q_sum = torch.zeros((), device=device)
-    window_updates = 0
-    attempt_start_s = time.monotonic()
-    wall_at_start_s = c.train_wall_s
-    window_t, window_step = time.monotonic(), c.step
+    report = _Report(spec, run, metrics, c, _progress_bar(progress_bar, c.step, sch.total_steps), device)
     outcome: Literal["finished", "stopped"] = "finished"
-
     try:
         while c.step < sch.total_steps:
             # act and step the environment
@@ -224,86 +191,21 @@ def _train(
             replay.add(
                 env.newest_frame(obs), action, result.reward, result.life_lost, result.truncated, c.game_start
             )
-            c.step += 1
-            c.life_return += result.reward
-            c.game_return += result.reward
-            c.game_steps += 1
-            c.game_start = False
-            if result.life_lost:
-                c.lives_lost += 1
-                metrics.write("life", c.step, life_return=c.life_return, lives_lost=c.lives_lost)
-                c.life_return = 0.0
-            if result.game_over or result.truncated:
-                replay.add_last(env.newest_frame(result.obs))
-                c.games += 1
-                recent_games.append(c.game_return)
-                metrics.write(
-                    "game",
-                    c.step,
-                    game_return=c.game_return,
-                    game_steps=c.game_steps,
-                    truncated=int(result.truncated),
-                    games=c.games,
-                )
-                c.life_return = c.game_return = 0.0
-                c.game_steps = 0
-                c.game_start = True
-                obs = env.reset()
-            else:
-                obs = result.obs
+            obs = _count_step(c, result, pieces, metrics, report)
 
             # learn
             if c.step >= max(sch.learning_starts, c.updates_resume_step) and c.step % sch.train_every == 0:
-                beta = (
-                    beta_at(c.step, sch.total_steps, spec.replay.beta_start)
-                    if replay.tree is not None
-                    else 1.0
-                )
-                batch = replay.sample(spec.replay.batch_size, rng, beta)
-                stats = agent.update(batch)
-                if batch.slots is not None and stats.td_abs is not None:
-                    replay.update_priorities(batch.slots, stats.td_abs.cpu().numpy())
-                c.updates += 1
-                loss_sum += stats.loss
-                q_sum += stats.mean_q
-                window_updates += 1
+                report.update(_learn(spec, c, pieces))
             if c.step % sch.target_update_every == 0:
                 agent.sync_target()
 
-            # report
-            if bar is not None:
-                bar.update(1)
-            if c.step % sch.log_every_steps == 0 or c.step == sch.total_steps:
-                now = time.monotonic()
-                steps_per_s = (c.step - window_step) / max(now - window_t, 1e-9)
-                c.train_wall_s = wall_at_start_s + (now - attempt_start_s)
-                row: dict[str, float | int] = {
-                    "epsilon": epsilon,
-                    "steps_per_s": steps_per_s,
-                    "updates": c.updates,
-                    "lives_lost": c.lives_lost,
-                    "games": c.games,
-                    "train_wall_s": c.train_wall_s,
-                }
-                if window_updates:
-                    row["loss"] = float(loss_sum) / window_updates
-                    row["mean_q"] = float(q_sum) / window_updates
-                if recent_games:
-                    row["game_return_mean100"] = float(np.mean(recent_games))
-                metrics.write("train", c.step, **row)
-                _report(bar, spec, c, row, steps_per_s)
-                atomic_write_text(run.progress, _progress_json(c, sch.total_steps, steps_per_s))
-                loss_sum.zero_()
-                q_sum.zero_()
-                window_updates = 0
-                window_t, window_step = now, c.step
-
-            # checkpoint
+            # report, then checkpoint
+            report.step(c, epsilon)
             stop = should_stop(c.step)
             if stop or is_checkpoint_step(
                 c.step, sch.total_steps, ck.dense_every_steps, ck.dense_until_steps, ck.sparse_every_steps
             ):
-                c.train_wall_s = wall_at_start_s + (time.monotonic() - attempt_start_s)
+                c.train_wall_s = report.wall_s()
                 metrics.flush()
                 save(run, c, obs, pieces, ck.keep_replay_last)
                 if stop and c.step < sch.total_steps:
@@ -312,8 +214,7 @@ def _train(
                     break
     finally:
         metrics.close()
-        if bar is not None:
-            bar.close()
+        report.close()
     if outcome == "finished":
         log.info(
             "finished: %d steps, %d games, %d lives lost, %.0f s of training",
@@ -323,6 +224,159 @@ def _train(
             c.train_wall_s,
         )
     return TrainOutcome(outcome, c.step)
+
+
+def _start(spec: TrainingSpec, run: RunFolder, pieces: Pieces) -> tuple[Counters, np.ndarray] | TrainOutcome:
+    """Where this attempt starts: the newest verified checkpoint with its replay; failing
+    that, the newest whole weights with an empty replay (refilled before updates resume);
+    failing that, step 0. A run already at its last step says so instead."""
+    sch = spec.schedule
+    latest = ckpt_io.latest_verified(run.checkpoints, need_replay=True)
+    if latest is None:  # every replay lost or corrupt: the newest whole weights beat step 0
+        latest = ckpt_io.latest_verified(run.checkpoints, need_replay=False)
+    if latest is not None and latest.step >= sch.total_steps:
+        log.info("run already finished: %s holds step %d of %d", latest.path, latest.step, sch.total_steps)
+        return TrainOutcome("already_finished", latest.step)
+    if latest is not None and latest.has_replay:
+        c, obs = restore(latest, pieces)
+        log.info("resumed from %s at step %d", latest.path.name, c.step)
+        return c, obs
+    if latest is not None:
+        c, _ = restore(latest, pieces, with_replay=False)
+        # the replay is empty: a new game starts it, and acting with the restored network at
+        # the scheduled epsilon refills it before any update
+        obs = pieces.env.reset()
+        c.game_start, c.life_return, c.game_return, c.game_steps = True, 0.0, 0.0, 0
+        refill = max(sch.learning_starts, spec.replay.batch_size)
+        c.updates_resume_step = c.step + refill
+        log.warning(
+            "no checkpoint with a whole replay: resumed from the weights of %s at step %d; "
+            "acting %d steps to refill the replay before updates resume",
+            latest.path.name,
+            c.step,
+            refill,
+        )
+        return c, obs
+    agent = pieces.agent
+    log.info("starting seed %d in %s on %s (%s)", spec.seed, run.root, agent.device, agent.precision)
+    return Counters(), pieces.env.reset()
+
+
+def _count_step(
+    c: Counters, result: StepResult, pieces: Pieces, metrics: MetricsLog, report: _Report
+) -> np.ndarray:
+    """Count the step just taken (a life lost, a game over) and return the next observation:
+    the step's own, or a new game's first when this one ended."""
+    c.step += 1
+    c.life_return += result.reward
+    c.game_return += result.reward
+    c.game_steps += 1
+    c.game_start = False
+    if result.life_lost:
+        c.lives_lost += 1
+        metrics.write("life", c.step, life_return=c.life_return, lives_lost=c.lives_lost)
+        c.life_return = 0.0
+    if not (result.game_over or result.truncated):
+        return result.obs
+    pieces.replay.add_last(pieces.env.newest_frame(result.obs))
+    c.games += 1
+    report.game(c.game_return)
+    metrics.write(
+        "game",
+        c.step,
+        game_return=c.game_return,
+        game_steps=c.game_steps,
+        truncated=int(result.truncated),
+        games=c.games,
+    )
+    c.life_return = c.game_return = 0.0
+    c.game_steps = 0
+    c.game_start = True
+    return pieces.env.reset()
+
+
+def _learn(spec: TrainingSpec, c: Counters, pieces: Pieces) -> UpdateStats:
+    """One update from a sampled batch (and, with prioritized replay, its new priorities)."""
+    replay = pieces.replay
+    beta = (
+        beta_at(c.step, spec.schedule.total_steps, spec.replay.beta_start) if replay.tree is not None else 1.0
+    )
+    batch = replay.sample(spec.replay.batch_size, pieces.rng, beta)
+    stats = pieces.agent.update(batch)
+    if batch.slots is not None and stats.td_abs is not None:
+        replay.update_priorities(batch.slots, stats.td_abs.cpu().numpy())
+    c.updates += 1
+    return stats
+
+
+class _Report:
+    """The attempt's reporting: loss and Q sums over the log window (kept on the device, read
+    once a window), the last 100 games, the training clock, the metrics rows, progress.json and
+    the progress bar or log line."""
+
+    def __init__(
+        self,
+        spec: TrainingSpec,
+        run: RunFolder,
+        metrics: MetricsLog,
+        c: Counters,
+        bar: Any,
+        device: torch.device,
+    ) -> None:
+        self.spec, self.run, self.metrics, self.bar = spec, run, metrics, bar
+        self.recent_games: deque[float] = deque(maxlen=100)
+        self.loss_sum = torch.zeros((), device=device)
+        self.q_sum = torch.zeros((), device=device)
+        self.window_updates = 0
+        self.attempt_start_s = time.monotonic()
+        self.wall_at_start_s = c.train_wall_s
+        self.window_t, self.window_step = time.monotonic(), c.step
+
+    def wall_s(self) -> float:
+        """Training seconds over every attempt so far."""
+        return self.wall_at_start_s + (time.monotonic() - self.attempt_start_s)
+
+    def update(self, stats: UpdateStats) -> None:
+        self.loss_sum += stats.loss
+        self.q_sum += stats.mean_q
+        self.window_updates += 1
+
+    def game(self, game_return: float) -> None:
+        self.recent_games.append(game_return)
+
+    def step(self, c: Counters, epsilon: float) -> None:
+        if self.bar is not None:
+            self.bar.update(1)
+        total = self.spec.schedule.total_steps
+        if c.step % self.spec.schedule.log_every_steps != 0 and c.step != total:
+            return
+        now = time.monotonic()
+        steps_per_s = (c.step - self.window_step) / max(now - self.window_t, 1e-9)
+        c.train_wall_s = self.wall_s()
+        row: dict[str, float | int] = {
+            "epsilon": epsilon,
+            "steps_per_s": steps_per_s,
+            "updates": c.updates,
+            "lives_lost": c.lives_lost,
+            "games": c.games,
+            "train_wall_s": c.train_wall_s,
+        }
+        if self.window_updates:
+            row["loss"] = float(self.loss_sum) / self.window_updates
+            row["mean_q"] = float(self.q_sum) / self.window_updates
+        if self.recent_games:
+            row["game_return_mean100"] = float(np.mean(self.recent_games))
+        self.metrics.write("train", c.step, **row)
+        _report(self.bar, self.spec, c, row, steps_per_s)
+        atomic_write_text(self.run.progress, _progress_json(c, total, steps_per_s))
+        self.loss_sum.zero_()
+        self.q_sum.zero_()
+        self.window_updates = 0
+        self.window_t, self.window_step = now, c.step
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
 
 
 # The checkpoint file of each part of DQNAgent.state_dict(): model.pt (the online network) is
