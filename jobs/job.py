@@ -6,6 +6,7 @@ retry, a manual resubmit) resumes the same way: from the run folder's newest che
 
 from __future__ import annotations
 
+import contextlib
 import datetime
 import json
 import logging
@@ -16,6 +17,7 @@ import sys
 import threading
 import time
 import traceback
+from pathlib import Path
 from typing import Any
 
 import submitit
@@ -91,6 +93,8 @@ class TrainingJob:
         spec = self.spec
         env = submitit.JobEnvironment()
         job_id = env.job_id if env.activated() else "debug"
+        if env.activated():
+            _drop_pattern_folder(env.paths.folder)
         attempt = ledger.start_attempt(run.ledger, job_id)
         log.info("attempt %d of %s seed %d (job %s) in %s", attempt, spec.name, spec.seed, job_id, run.root)
         crashes_before = ledger.summarize(ledger.read(run.ledger)).crashes
@@ -154,6 +158,13 @@ class TrainingJob:
     def checkpoint(self, *args: Any, **kwargs: Any) -> submitit.helpers.DelayedSubmission:
         """State lives in the run folder, so the next attempt is just this job again."""
         return submitit.helpers.DelayedSubmission(TrainingJob(self.spec, self.runs_root))
+
+
+def _drop_pattern_folder(job_folder: Path) -> None:
+    """submitit's local controller creates the executor's folder pattern itself, literally and
+    empty (``logs/%j`` beside ``logs/<job id>``), before each start: clear it away."""
+    with contextlib.suppress(OSError):
+        (job_folder.parent / "%j").rmdir()
 
 
 # Two private submitit calls, used nowhere else (pinned by tests/test_slurm.py: its warning and

@@ -36,6 +36,7 @@ def test_smoke_experiment_through_make_submit(tmp_path, exp):
         state = torch.load(d / "model.pt", weights_only=True)  # the network's state dict, no pickle
         assert all(isinstance(v, torch.Tensor) for v in state.values())
     assert ledger(run)[-1]["cause"] == "finished"
+    assert not (run / "logs" / "%j").exists()  # submitit's literal pattern folder is cleared away
     again = make("submit", f"EXP={exp}", "CLUSTER=local", "WAIT=1", f"RUNS={runs}")
     assert again.returncode == 0 and "already finished" in again.stdout
     status = make("status", f"RUNS={runs}")
