@@ -28,7 +28,9 @@ BUDGETS = {
 
 
 def matched_budgets(summary: pa.Table, experiments: list[str], by: str) -> pa.Table:
-    """One row per (budget, experiment): the newest checkpoint of each seed within the budget."""
+    """One row per (budget, experiment): the newest checkpoint of each seed within the budget,
+    from the seeds trained that far (a run not yet at a budget is no result there: its newest
+    checkpoint is not carried forward)."""
     column, scale = BUDGETS[by]
     rows = summary.to_pylist()
     per: dict[str, dict[int, list[dict]]] = {}
@@ -48,6 +50,8 @@ def matched_budgets(summary: pa.Table, experiments: list[str], by: str) -> pa.Ta
         for exp in experiments:
             picks = []
             for seed_rows in per[exp].values():
+                if max(r[column] for r in seed_rows) * scale < budget * (1 - 1e-9):
+                    continue  # this seed has not been trained to the budget yet
                 within = [r for r in seed_rows if r[column] * scale <= budget * (1 + 1e-9)]
                 if within:
                     picks.append(max(within, key=lambda r: r[column]))

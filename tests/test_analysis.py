@@ -272,3 +272,28 @@ def test_analysis_cli_bad_input_is_one_message_and_exit_2(tmp_path, capsys, argv
     err = capsys.readouterr().err
     assert expected in err and "Traceback" not in err and err.count("\n") == 1
     assert not (tmp_path / "res").exists() and not (tmp_path / "pub").exists()
+
+
+@pytest.mark.unit
+def test_matched_budgets_never_carry_a_run_past_its_newest_checkpoint():
+    """A run trained to 200k steps has no result at 300k: its 200k checkpoint is not shown
+    there as if it were the 300k agent (a run still training looked finished)."""
+    import pyarrow as pa
+
+    from analysis.compare import matched_budgets
+
+    def row(exp, step, mean):
+        return {
+            "experiment": exp, "seed": 0, "checkpoint_step": step, "reward_mean": mean,
+            "reward_mean_ci_low": mean - 1, "reward_mean_ci_high": mean + 1, "n_episodes": 100,
+        }  # fmt: skip
+
+    long_run = [row("long", 100_000, 1.0), row("long", 200_000, 2.0), row("long", 300_000, 3.0)]
+    short_run = [row("short", 100_000, 10.0), row("short", 150_000, 15.0), row("short", 200_000, 20.0)]
+    table = matched_budgets(pa.Table.from_pylist([*long_run, *short_run]), ["long", "short"], "steps")
+    got = {(r["budget"], r["experiment"]): r["reward_mean"] for r in table.to_pylist()}
+    assert got == {
+        (100_000, "long"): 1.0, (100_000, "short"): 10.0,
+        (200_000, "long"): 2.0, (200_000, "short"): 20.0,
+        (300_000, "long"): 3.0,
+    }  # fmt: skip
