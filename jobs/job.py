@@ -93,7 +93,7 @@ class TrainingJob:
         spec = self.spec
         env = submitit.JobEnvironment()
         job_id = env.job_id if env.activated() else "debug"
-        if env.activated():
+        if env.activated() and env.cluster == "local":
             _drop_pattern_folder(env.paths.folder)
         attempt = ledger.start_attempt(run.ledger, job_id)
         log.info("attempt %d of %s seed %d (job %s) in %s", attempt, spec.name, spec.seed, job_id, run.root)
