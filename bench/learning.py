@@ -22,7 +22,7 @@ import time
 from collections.abc import Iterator
 from concurrent.futures import ProcessPoolExecutor
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -115,7 +115,7 @@ def _train_and_score_here(
     logging.getLogger("dqn_core").setLevel(logging.INFO)
     with mutant(mutant_name):
         score = train_and_score(seed, precision, root, overrides)
-    return SeedScore(score.seed, score.precision, score.by_step, score.wall_s, "\n".join(lines.lines))
+    return replace(score, log="\n".join(lines.lines))
 
 
 def study(
