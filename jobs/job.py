@@ -170,7 +170,7 @@ def _drop_pattern_folder(job_folder: Path) -> None:
 # Two private submitit calls, used nowhere else (pinned by tests/test_slurm.py: its warning and
 # crash-recovery tests fail if submitit renames them): the signal its sbatch scripts ask SLURM
 # to send before the time limit, and its own "scontrol requeue" of the running job.
-def _warning_signal() -> int:
+def warning_signal() -> int:
     """The signal submitit's sbatch line ``--signal=USR2@lead`` names (USR2 by default)."""
     return submitit.JobEnvironment._usr_sig()
 
@@ -184,7 +184,7 @@ def _intercept_warning_signal(warned: threading.Event) -> Any:
     """Replace submitit's warning-signal handler (which would requeue mid-step) by one that
     asks the trainer to finish its step and write a full checkpoint; returns a function that
     then hands over to submitit's handler."""
-    sig = _warning_signal()
+    sig = warning_signal()
     original = signal.getsignal(sig)
 
     def on_warning(signum: int, frame: Any) -> None:

@@ -6,7 +6,9 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import shlex
 import shutil
+import signal
 import subprocess
 import sys
 from collections.abc import Iterator
@@ -24,7 +26,7 @@ from dqn_core.schedules import checkpoint_steps
 from dqn_core.trainer import NotResumable, refuse_unresumable
 from jobs import ledger
 from jobs.catalogue import SpecError
-from jobs.job import TrainingJob
+from jobs.job import TrainingJob, warning_signal
 from jobs.spec import CLUSTERS, ExperimentSpec
 from jobs.status import process_start_ticks
 
@@ -193,17 +195,36 @@ def _check_checkpoint_reachable(spec: ExperimentSpec, runs_root: Path) -> None:
         )
 
 
+def python_ignoring_early_warnings() -> str:
+    """The command that starts an attempt's Python with the warning signal ignored.
+
+    Python's default for USR2 is to die, and neither submitit's handler nor ours exists
+    until submitit has loaded the job's pickle (seconds, with torch): a warning (or a
+    pre-emption's USR2) in that window killed the attempt for good, with no requeue and no
+    ledger record. An ignored signal stays ignored through exec, until a handler replaces it;
+    a warning ignored so early is covered by the SIGTERM checkpoint at the time limit."""
+    name = signal.Signals(warning_signal()).name.removeprefix("SIG")
+    script = f'trap "" {name}; exec "$0" "$@"'
+    return f"sh -c {shlex.quote(script)} {shlex.quote(sys.executable)}"
+
+
 def make_executor(spec: ExperimentSpec, cluster: str, folder: Path) -> submitit.Executor:
     """Map ``spec.resources`` onto submitit's parameters for ``cluster``."""
     r = spec.resources
     executor: submitit.Executor
     # the job decides timeout or pre-emption and caps timeouts (resources.max_timeouts) itself,
     # from the ledger: submitit's own countdown must never refuse a requeue first
+    python = python_ignoring_early_warnings()
     if cluster == "local":  # the local executor itself: AutoExecutor hides its timeout options
-        executor = submitit.LocalExecutor(folder=folder, max_num_timeout=SUBMITIT_NEVER_REFUSES)
+        executor = submitit.LocalExecutor(
+            folder=folder, max_num_timeout=SUBMITIT_NEVER_REFUSES, python=python
+        )
     else:
         executor = submitit.AutoExecutor(
-            folder=folder, cluster=cluster, slurm_max_num_timeout=SUBMITIT_NEVER_REFUSES
+            folder=folder,
+            cluster=cluster,
+            slurm_max_num_timeout=SUBMITIT_NEVER_REFUSES,
+            slurm_python=python,
         )
     params: dict[str, Any] = {
         "name": f"{spec.name}",

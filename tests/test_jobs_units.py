@@ -5,6 +5,10 @@ from __future__ import annotations
 
 import json
 import os
+import shlex
+import signal
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -256,3 +260,26 @@ def test_make_executor_local_uses_the_spec_lead_and_never_refuses_a_requeue(tmp_
     assert isinstance(executor, submitit.LocalExecutor)
     assert executor.parameters["signal_delay_s"] == 45
     assert executor.max_num_timeout == SUBMITIT_NEVER_REFUSES
+
+
+@pytest.mark.parametrize("cluster", ["local", "slurm"])
+def test_an_attempt_survives_a_warning_before_any_handler_exists(tmp_path, cluster):
+    """A USR2 that reaches an attempt while Python starts (before submitit or the job installs
+    a handler) must not kill it: the executor's python command starts with USR2 ignored, and a
+    handler installed later still receives the next one."""
+    executor = make_executor(small_spec("smoke-ram"), cluster, tmp_path / "%j")
+    python = executor.python if cluster == "local" else executor._executor.python
+    probe = (
+        "import os, signal\n"
+        "os.kill(os.getpid(), signal.SIGUSR2)\n"  # before any handler: ignored, not fatal
+        "seen = []\n"
+        "signal.signal(signal.SIGUSR2, lambda s, f: seen.append(s))\n"
+        "os.kill(os.getpid(), signal.SIGUSR2)\n"
+        "print('alive', len(seen))\n"
+    )
+    done = subprocess.run(f"{python} -c {shlex.quote(probe)}", shell=True, capture_output=True, text=True)
+    assert done.returncode == 0, (done.returncode, done.stderr)
+    assert done.stdout.split() == ["alive", "1"]
+    # the plain interpreter, as submitit would start it by default, dies of the same signal
+    plain = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True)
+    assert plain.returncode == -signal.SIGUSR2

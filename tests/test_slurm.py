@@ -196,3 +196,17 @@ def test_wait_returns_when_the_job_dies_without_a_result(tmp_path):
     _, err = waiter.communicate(timeout=300)
     assert waiter.returncode == 1 and "left the queue without a result" in err, err
     assert time.monotonic() - t < 60  # squeue answered: a short grace, not the 90 s for no answer
+
+
+def test_a_warning_while_the_attempt_starts_does_not_kill_it(tmp_path):
+    """Issue 10 item 9: a USR2 that reached an attempt while Python was still starting (no
+    handler yet: the default action kills) ended the run for good, with no requeue."""
+    runs = tmp_path / "runs"
+    run = runs / "smoke-ram" / "seed-0"
+    submit(runs)
+    jid = job_id(run)
+    log_out = run / "logs" / jid / f"{jid}_0_log.out"
+    wait_for(log_out.exists, 120, "the job step to start", poll_s=0.02)  # srun made its log
+    subprocess.run(["scancel", "--signal=USR2", jid], check=True)
+    # killed, the job would leave the queue with no ledger end at all
+    wait_for(lambda: ends(run)[-1:] == ["finished"], 300, "the run to finish")
