@@ -92,9 +92,9 @@ def prepare(experiment: str, root: Path) -> dict[str, float]:
     run.checkpoints.mkdir(parents=True, exist_ok=True)
     run.spec_path.write_text(spec.to_json())
     pieces = build(spec, torch.device("cpu"))
-    fill(pieces.replay, record_games(TAPE_SLOTS))
+    fill(pieces.replay.lanes[0], record_games(TAPE_SLOTS))  # one game: one lane
     counters = Counters(step=spec.replay.capacity)
-    obs = pieces.env.reset()
+    obs = pieces.envs[0].reset()[None]
     t = time.perf_counter()
     save(run, counters, obs, pieces, keep_replay_last=1)
     pause_s = time.perf_counter() - t
@@ -104,7 +104,7 @@ def prepare(experiment: str, root: Path) -> dict[str, float]:
         "replay_gb": pieces.replay.nbytes / 1e9,
         "checkpoint_pause_s": pause_s,
         "size_gb": sum(p.stat().st_size for p in folder.rglob("*") if p.is_file()) / 1e9,
-        "frames_checksum": _checksum(pieces.replay),
+        "frames_checksum": _checksum(pieces.replay.lanes[0]),
     }
 
 
@@ -119,7 +119,7 @@ def resume(experiment: str, root: Path) -> dict[str, float]:
     t = time.perf_counter()
     restore(latest, pieces)
     load_s = time.perf_counter() - t
-    checksum = _checksum(pieces.replay)
+    checksum = _checksum(pieces.replay.lanes[0])
     del pieces
     gc.collect()
     t = time.perf_counter()

@@ -34,12 +34,14 @@ def probe_states(run: Path, spec: ExperimentSpec, count: int) -> tuple[np.ndarra
         raise SystemExit(f"{run}: no checkpoint with a replay to draw states from")
     e = spec.env
     env = make_env(e.observation, spec.seed, e.noop_max, e.frame_skip, e.frame_stack, None, e.stack_padding)
+    # with parallel games (env.num_envs) the states come from the first game's replay lane
+    prefix = "replay/lane-0/" if e.num_envs > 1 else "replay/"
     replay = ReplayBuffer(
-        spec.replay.capacity, env.frame_shape, env.frame_stack, env.obs_dtype, e.stack_padding
+        spec.replay.capacity // e.num_envs, env.frame_shape, env.frame_stack, env.obs_dtype, e.stack_padding
     )
     state = replay.state_dict()  # its own arrays, filled in place
     for name, dst in state.items():
-        ck.load_array(latest, f"replay/{name}", out=dst)
+        ck.load_array(latest, f"{prefix}{name}", out=dst)
     replay.load_state_dict(state)
     idx = replay.sample_indices(count, np.random.default_rng(0))
     return replay.stacked(idx), env.num_actions

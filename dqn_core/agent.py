@@ -60,11 +60,21 @@ class DQNAgent:
     def act(self, obs: np.ndarray, epsilon: float, rng: np.random.Generator) -> int:
         """Epsilon-greedy. Both random draws are made every call so the RNG stream, and so a
         resumed run, does not depend on which branch was taken."""
-        explore = rng.random() < epsilon
-        random_action = int(rng.integers(self.num_actions))
-        if explore:
-            return random_action
-        return int(self.greedy(obs[None])[0])
+        return int(self.act_all(obs[None], epsilon, rng)[0])
+
+    def act_all(self, obs: np.ndarray, epsilon: float, rng: np.random.Generator) -> np.ndarray:
+        """:meth:`act` for a batch of games (B, ...), one forward for the greedy ones. The draws
+        go game by game (explore?, random action), so one game draws as :meth:`act` does."""
+        actions = np.empty(len(obs), dtype=np.int64)
+        explore = np.empty(len(obs), dtype=bool)
+        for k in range(len(obs)):
+            explore[k] = rng.random() < epsilon
+            actions[k] = rng.integers(self.num_actions)
+        if not explore.any():  # the common case once epsilon has decayed: no copy of obs
+            return self.greedy(obs).astype(np.int64)
+        if not explore.all():
+            actions[~explore] = self.greedy(obs[~explore])
+        return actions
 
     @torch.inference_mode()
     def q_values(self, obs: np.ndarray) -> torch.Tensor:

@@ -277,3 +277,154 @@ class ReplayBuffer:
         prev = (starts - 1) % self.capacity
         oldest = 0 if self.size < self.capacity else self.cursor
         assert self.last[prev[starts != oldest]].all(), "a game start not preceded by a last"
+
+
+def _concat(batches: list[Batch]) -> Batch:
+    """The batches one after another, field by field."""
+
+    def cat(name: str) -> np.ndarray | None:
+        parts = [getattr(b, name) for b in batches]
+        return None if parts[0] is None else np.concatenate(parts)
+
+    return Batch(
+        obs=np.concatenate([b.obs for b in batches]),
+        actions=np.concatenate([b.actions for b in batches]),
+        rewards=np.concatenate([b.rewards for b in batches]),
+        next_obs=np.concatenate([b.next_obs for b in batches]),
+        terminated=np.concatenate([b.terminated for b in batches]),
+        discounts=cat("discounts"),
+    )
+
+
+class LanedReplay:
+    """The replay of ``env.num_envs`` games played side by side: one lane (a
+    :class:`ReplayBuffer` of ``capacity // lanes`` slots) per game, so a stack or an n-step
+    return never joins two games' frames. A batch is drawn over every lane's slots together:
+    uniformly, or by priority over one mass (each lane a sum tree; a new transition enters at
+    the largest priority seen in any lane). A slot of lane k is ``k * lane_capacity + slot``.
+
+    With one lane it is that lane: the same draws, the same checkpoint arrays."""
+
+    def __init__(self, lanes: list[ReplayBuffer]) -> None:
+        self.lanes = lanes
+        self.lane_capacity = lanes[0].capacity
+        self.prioritized = lanes[0].tree is not None
+
+    @property
+    def size(self) -> int:
+        return sum(lane.size for lane in self.lanes)
+
+    @property
+    def nbytes(self) -> int:
+        return sum(lane.nbytes for lane in self.lanes)
+
+    def add(
+        self,
+        lane: int,
+        frame: np.ndarray,
+        action: int,
+        reward: float,
+        terminated: bool,
+        truncated: bool,
+        first: bool,
+    ) -> None:
+        """Store one transition of game ``lane`` (see :meth:`ReplayBuffer.add`)."""
+        self.lanes[lane].add(frame, action, reward, terminated, truncated, first)
+
+    def add_last(self, lane: int, frame: np.ndarray) -> None:
+        self.lanes[lane].add_last(frame)
+
+    def sample(self, batch_size: int, rng: np.random.Generator, beta: float = 1.0) -> Batch:
+        if len(self.lanes) == 1:
+            return self.lanes[0].sample(batch_size, rng, beta)
+        if self.prioritized:
+            lane, slot = self._draw_prioritized(batch_size, rng)
+        else:
+            lane, slot = self._draw_uniform(batch_size, rng)
+        order = np.argsort(lane, kind="stable")  # lane by lane: one batch_at call per lane
+        lane, slot = lane[order], slot[order]
+        parts = [self.lanes[k].batch_at(slot[lane == k]) for k in np.unique(lane)]
+        batch = _concat(parts)
+        if not self.prioritized:
+            return batch
+        leaves = np.empty(lane.shape, dtype=np.float64)
+        for k in np.unique(lane):
+            leaves[lane == k] = self.lanes[k].tree.leaves[slot[lane == k]]  # type: ignore[union-attr]
+        probs = leaves / self._totals().sum()
+        weights = (self.size * probs) ** -beta
+        slots = lane * self.lane_capacity + slot
+        return replace(batch, slots=slots, weights=(weights / weights.max()).astype(np.float32))
+
+    def _valid(self, lane: np.ndarray, slot: np.ndarray) -> np.ndarray:
+        ok = np.zeros(lane.shape, dtype=bool)
+        for k in np.unique(lane):
+            here = lane == k
+            ok[here] = self.lanes[k].valid_mask(slot[here])
+        return ok
+
+    def _draw_uniform(self, batch_size: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        """Uniform over every lane's written slots (valid ones kept, as one lane does)."""
+        sizes = np.array([lane.size for lane in self.lanes])
+        ends = np.cumsum(sizes)
+        lanes, slots = np.empty(0, np.int64), np.empty(0, np.int64)
+        while lanes.size < batch_size:
+            g = rng.integers(0, ends[-1], size=2 * batch_size)
+            lane = np.searchsorted(ends, g, side="right")
+            slot = g - (ends[lane] - sizes[lane])
+            ok = self._valid(lane, slot)
+            lanes, slots = np.concatenate([lanes, lane[ok]]), np.concatenate([slots, slot[ok]])
+        return lanes[:batch_size], slots[:batch_size]
+
+    def _totals(self) -> np.ndarray:
+        return np.array([lane.tree.total for lane in self.lanes])  # type: ignore[union-attr]
+
+    def _find(self, mass: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The (lane, slot) whose range of the lanes' joint priority mass holds each value."""
+        totals = self._totals()
+        ends = np.cumsum(totals)
+        mass = np.minimum(mass, np.nextafter(ends[-1], 0))
+        lane = np.minimum(np.searchsorted(ends, mass, side="right"), len(totals) - 1)
+        within = mass - (ends[lane] - totals[lane])
+        slot = np.empty(lane.shape, np.int64)
+        for k in np.unique(lane):
+            here = lane == k
+            top = np.nextafter(totals[k], 0)
+            slot[here] = self.lanes[k].tree.find(np.clip(within[here], 0, top))  # type: ignore[union-attr]
+        return lane, slot
+
+    def _draw_prioritized(self, batch_size: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        """Stratified over the joint mass, as one lane draws; invalid draws drawn again."""
+        total = float(self._totals().sum())
+        lane, slot = self._find((np.arange(batch_size) + rng.random(batch_size)) * (total / batch_size))
+        bad = ~self._valid(lane, slot)
+        while bad.any():
+            lane[bad], slot[bad] = self._find(rng.random(int(bad.sum())) * total)
+            bad = ~self._valid(lane, slot)
+        return lane, slot
+
+    def update_priorities(self, slots: np.ndarray, td_abs: np.ndarray) -> None:
+        lane, slot = np.divmod(np.asarray(slots), self.lane_capacity)
+        td_abs = np.asarray(td_abs)
+        for k in np.unique(lane):
+            here = lane == k
+            self.lanes[k].update_priorities(slot[here], td_abs[here])
+        top = max(lane.max_priority for lane in self.lanes)
+        for one in self.lanes:  # new transitions in every lane enter at the joint maximum
+            one.max_priority = top
+
+    def state_dict(self) -> dict[str, np.ndarray]:
+        if len(self.lanes) == 1:
+            return self.lanes[0].state_dict()
+        return {
+            f"lane-{k}/{name}": v
+            for k, lane in enumerate(self.lanes)
+            for name, v in lane.state_dict().items()
+        }
+
+    def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
+        if len(self.lanes) == 1:
+            self.lanes[0].load_state_dict(state)
+            return
+        for k, lane in enumerate(self.lanes):
+            prefix = f"lane-{k}/"
+            lane.load_state_dict({n[len(prefix) :]: v for n, v in state.items() if n.startswith(prefix)})

@@ -57,6 +57,15 @@ class EnvSpec(Frozen):
         description="How a game's first image stack is filled: zeros (Dopamine, SB3) or the first "
         "frame repeated (gym's FrameStack, which the paper used). Evaluation pads as training did.",
     )
+    num_envs: int = Field(
+        1,
+        ge=1,
+        le=256,
+        description="Games played side by side (parallel actors, Mnih et al. 2016): one batched "
+        "forward picks every game's action, each game keeps its own replay lane, and the schedule "
+        "stays in agent steps (a step of N games is N agent steps, with as many updates as "
+        "schedule.train_every asks). Faster where the update runs on a GPU; on a few CPU cores 1.",
+    )
 
 
 class AgentSpec(Frozen):
@@ -191,4 +200,24 @@ class TrainingSpec(Frozen):
         least = self.frame_stack + r.n_step + 1  # below this no slot may ever start a transition
         if r.capacity < least:
             raise ValueError(f"replay.capacity ({r.capacity}) must be at least {least}")
+        n = self.env.num_envs
+        if n > 1:
+            if r.capacity % n or r.capacity // n < least:
+                raise ValueError(
+                    f"replay.capacity ({r.capacity}) must be a multiple of env.num_envs ({n}), with at "
+                    f"least {least} slots for each game's lane"
+                )
+            c = self.checkpoint
+            for path, value in (
+                ("schedule.total_steps", s.total_steps),
+                ("schedule.log_every_steps", s.log_every_steps),
+                ("checkpoint.dense_every_steps", c.dense_every_steps),
+                ("checkpoint.dense_until_steps", c.dense_until_steps),
+                ("checkpoint.sparse_every_steps", c.sparse_every_steps),
+            ):
+                if value % n:
+                    raise ValueError(
+                        f"{path} ({value}) must be a multiple of env.num_envs ({n}): {n} games "
+                        f"step together, so only every {n}th agent step ends a step of all of them"
+                    )
         return self

@@ -13,7 +13,7 @@ import sys
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass, field, fields
 from typing import Any, Literal
 
 import numpy as np
@@ -25,7 +25,7 @@ from dqn_core.envs import ACTION_MAP, BreakoutEnv, CartPoleEnv, StepResult, make
 from dqn_core.machine import keep_freed_memory, pick_device, precision_for, usable_threads
 from dqn_core.metrics import MetricsLog, atomic_write_text, format_duration
 from dqn_core.networks import build_q_network
-from dqn_core.replay import ReplayBuffer
+from dqn_core.replay import LanedReplay, ReplayBuffer
 from dqn_core.run_folder import RunFolder
 from dqn_core.schedules import beta_at, epsilon_at, is_checkpoint_step
 from dqn_core.spec import TrainingSpec
@@ -44,28 +44,51 @@ class TrainOutcome:
 
 
 @dataclass
-class Counters:
-    """Everything countable about a run; saved in every checkpoint."""
+class GameCounters:
+    """One game in play (of ``env.num_envs``): its returns so far and whether its next step is
+    its first."""
 
-    step: int = 0
-    updates: int = 0
-    lives_lost: int = 0  # training episodes
-    games: int = 0
-    train_wall_s: float = 0.0
     life_return: float = 0.0
     game_return: float = 0.0
     game_steps: int = 0
     game_start: bool = True
+
+
+@dataclass
+class Counters:
+    """Everything countable about a run; saved in every checkpoint."""
+
+    step: int = 0  # agent steps, over all games
+    updates: int = 0
+    lives_lost: int = 0  # training episodes
+    games: int = 0
+    train_wall_s: float = 0.0
     # after a resume from weights alone (the replay lost): no updates before this step, while
     # acting refills the replay (0: the schedule's learning_starts alone decides)
     updates_resume_step: int = 0
+    playing: list[GameCounters] = field(default_factory=lambda: [GameCounters()])
+
+    @classmethod
+    def fresh(cls, num_envs: int) -> Counters:
+        return cls(playing=[GameCounters() for _ in range(num_envs)])
+
+    @classmethod
+    def from_state(cls, state: dict[str, Any]) -> Counters:
+        """From a checkpoint's ``counters``; one written before parallel games held its one
+        game's fields at the top level."""
+        state = dict(state)
+        if "playing" in state:
+            playing = [GameCounters(**g) for g in state.pop("playing")]
+        else:
+            playing = [GameCounters(**{f.name: state.pop(f.name) for f in fields(GameCounters)})]
+        return cls(**state, playing=playing)
 
 
 @dataclass
 class Pieces:
-    env: BreakoutEnv | CartPoleEnv
+    envs: list[BreakoutEnv | CartPoleEnv]  # env.num_envs games, stepped together
     agent: DQNAgent
-    replay: ReplayBuffer
+    replay: LanedReplay  # a lane per game
     rng: np.random.Generator
 
 
@@ -94,18 +117,30 @@ def build_network(spec: TrainingSpec, num_actions: int, obs_shape: tuple[int, ..
     )
 
 
+def env_seed(seed: int, game: int) -> int:
+    """The seed of game ``game`` of ``env.num_envs``: the run's own for the first, so one
+    game plays as before parallel games existed; the others' apart from every run seed's."""
+    if game == 0:
+        return seed
+    return int(np.random.SeedSequence([seed, game]).generate_state(1)[0])
+
+
 def build(spec: TrainingSpec, device: torch.device) -> Pieces:
-    """The composition root: env, networks, agent, replay and the run's RNG."""
+    """The composition root: envs, networks, agent, replay and the run's RNG."""
     e = spec.env
-    env = make_env(
-        e.observation,
-        spec.seed,
-        e.noop_max,
-        e.frame_skip,
-        e.frame_stack,
-        e.max_episode_steps,
-        e.stack_padding,
-    )
+    envs = [
+        make_env(
+            e.observation,
+            env_seed(spec.seed, k),
+            e.noop_max,
+            e.frame_skip,
+            e.frame_stack,
+            e.max_episode_steps,
+            e.stack_padding,
+        )
+        for k in range(e.num_envs)
+    ]
+    env = envs[0]
     online = build_network(spec, env.num_actions, env.obs_shape)
     target = build_network(spec, env.num_actions, env.obs_shape)
     a = spec.agent
@@ -121,19 +156,22 @@ def build(spec: TrainingSpec, device: torch.device) -> Pieces:
         precision_for(a.precision, device),
         double=a.double_dqn,
     )
-    replay = ReplayBuffer(
-        spec.replay.capacity,
-        env.frame_shape,
-        env.frame_stack,
-        env.obs_dtype,
-        e.stack_padding,
-        spec.replay.n_step,
-        a.gamma,
-        spec.replay.alpha if spec.replay.prioritized else None,
-        spec.replay.priority_eps,
-    )
+    lanes = [
+        ReplayBuffer(
+            spec.replay.capacity // e.num_envs,
+            env.frame_shape,
+            env.frame_stack,
+            env.obs_dtype,
+            e.stack_padding,
+            spec.replay.n_step,
+            a.gamma,
+            spec.replay.alpha if spec.replay.prioritized else None,
+            spec.replay.priority_eps,
+        )
+        for _ in range(e.num_envs)
+    ]
     rng = np.random.default_rng([spec.seed, ACTING_STREAM])
-    return Pieces(env, agent, replay, rng)
+    return Pieces(envs, agent, LanedReplay(lanes), rng)
 
 
 def train(
@@ -166,7 +204,7 @@ def _train(
         atomic_write_text(run.spec_path, spec.to_json())
     ckpt_io.clean_temporaries(run.checkpoints)
     pieces = build(spec, device)
-    env, agent, replay, rng = pieces.env, pieces.agent, pieces.replay, pieces.rng
+    envs, agent, replay, rng = pieces.envs, pieces.agent, pieces.replay, pieces.rng
     started = _start(spec, run, pieces)
     if isinstance(started, TrainOutcome):
         return started
@@ -176,7 +214,7 @@ def _train(
     outcome: Literal["finished", "stopped"] = "finished"
     try:
         while c.step < sch.total_steps:
-            # act and step the environment
+            # act and step the games (one, or env.num_envs side by side: as many agent steps)
             epsilon = epsilon_at(
                 c.step,
                 sch.learning_starts,
@@ -186,21 +224,30 @@ def _train(
             )
             if spec.agent.noisy and c.step >= sch.learning_starts:
                 epsilon = 0.0  # the network's noise explores
-            action = agent.act(obs, epsilon, rng)
-            result = env.step(action)
-            replay.add(
-                env.newest_frame(obs), action, result.reward, result.life_lost, result.truncated, c.game_start
-            )
-            obs = _count_step(c, result, pieces, metrics, report)
+            actions = agent.act_all(obs, epsilon, rng)
+            before = c.step
+            for k, env in enumerate(envs):
+                result = env.step(int(actions[k]))
+                replay.add(
+                    k,
+                    env.newest_frame(obs[k]),
+                    int(actions[k]),
+                    result.reward,
+                    result.life_lost,
+                    result.truncated,
+                    c.playing[k].game_start,
+                )
+                obs[k] = _count_step(c, k, result, pieces, metrics, report)
 
-            # learn
-            if c.step >= max(sch.learning_starts, c.updates_resume_step) and c.step % sch.train_every == 0:
+            # learn: an update for each agent step of these that the schedule trains on
+            first_update = max(sch.learning_starts, c.updates_resume_step)
+            for _ in range(_multiples(max(before, first_update - 1), c.step, sch.train_every)):
                 report.update(_learn(spec, c, pieces))
-            if c.step % sch.target_update_every == 0:
+            if _multiples(before, c.step, sch.target_update_every):
                 agent.sync_target()
 
             # report, then checkpoint
-            report.step(c, epsilon)
+            report.step(c, before, epsilon)
             stop = should_stop(c.step)
             if stop or is_checkpoint_step(
                 c.step, sch.total_steps, ck.dense_every_steps, ck.dense_until_steps, ck.sparse_every_steps
@@ -226,6 +273,17 @@ def _train(
     return TrainOutcome(outcome, c.step)
 
 
+def _multiples(after: int, upto: int, every: int) -> int:
+    """How many multiples of ``every`` lie in (after, upto]: with one game, whether ``upto``
+    is one."""
+    return max(0, upto // every - after // every)
+
+
+def _reset_all(pieces: Pieces) -> np.ndarray:
+    """A new game in every env: their first observations, stacked (games, *obs_shape)."""
+    return np.stack([env.reset() for env in pieces.envs])
+
+
 def _start(spec: TrainingSpec, run: RunFolder, pieces: Pieces) -> tuple[Counters, np.ndarray] | TrainOutcome:
     """Where this attempt starts: the newest verified checkpoint with its replay; failing
     that, the newest whole weights with an empty replay (refilled before updates resume);
@@ -245,8 +303,8 @@ def _start(spec: TrainingSpec, run: RunFolder, pieces: Pieces) -> tuple[Counters
         c, _ = restore(latest, pieces, with_replay=False)
         # the replay is empty: a new game starts it, and acting with the restored network at
         # the scheduled epsilon refills it before any update
-        obs = pieces.env.reset()
-        c.game_start, c.life_return, c.game_return, c.game_steps = True, 0.0, 0.0, 0
+        obs = _reset_all(pieces)
+        c.playing = [GameCounters() for _ in pieces.envs]
         refill = max(sch.learning_starts, spec.replay.batch_size)
         c.updates_resume_step = c.step + refill
         log.warning(
@@ -259,48 +317,46 @@ def _start(spec: TrainingSpec, run: RunFolder, pieces: Pieces) -> tuple[Counters
         return c, obs
     agent = pieces.agent
     log.info("starting seed %d in %s on %s (%s)", spec.seed, run.root, agent.device, agent.precision)
-    return Counters(), pieces.env.reset()
+    return Counters.fresh(len(pieces.envs)), _reset_all(pieces)
 
 
 def _count_step(
-    c: Counters, result: StepResult, pieces: Pieces, metrics: MetricsLog, report: _Report
+    c: Counters, k: int, result: StepResult, pieces: Pieces, metrics: MetricsLog, report: _Report
 ) -> np.ndarray:
-    """Count the step just taken (a life lost, a game over) and return the next observation:
-    the step's own, or a new game's first when this one ended."""
+    """Count the step game ``k`` just took (a life lost, a game over) and return its next
+    observation: the step's own, or a new game's first when this one ended."""
+    g = c.playing[k]
     c.step += 1
-    c.life_return += result.reward
-    c.game_return += result.reward
-    c.game_steps += 1
-    c.game_start = False
+    g.life_return += result.reward
+    g.game_return += result.reward
+    g.game_steps += 1
+    g.game_start = False
     if result.life_lost:
         c.lives_lost += 1
-        metrics.write("life", c.step, life_return=c.life_return, lives_lost=c.lives_lost)
-        c.life_return = 0.0
+        metrics.write("life", c.step, life_return=g.life_return, lives_lost=c.lives_lost)
+        g.life_return = 0.0
     if not (result.game_over or result.truncated):
         return result.obs
-    pieces.replay.add_last(pieces.env.newest_frame(result.obs))
+    env = pieces.envs[k]
+    pieces.replay.add_last(k, env.newest_frame(result.obs))
     c.games += 1
-    report.game(c.game_return)
+    report.game(g.game_return)
     metrics.write(
         "game",
         c.step,
-        game_return=c.game_return,
-        game_steps=c.game_steps,
+        game_return=g.game_return,
+        game_steps=g.game_steps,
         truncated=int(result.truncated),
         games=c.games,
     )
-    c.life_return = c.game_return = 0.0
-    c.game_steps = 0
-    c.game_start = True
-    return pieces.env.reset()
+    c.playing[k] = GameCounters()
+    return env.reset()
 
 
 def _learn(spec: TrainingSpec, c: Counters, pieces: Pieces) -> UpdateStats:
     """One update from a sampled batch (and, with prioritized replay, its new priorities)."""
     replay = pieces.replay
-    beta = (
-        beta_at(c.step, spec.schedule.total_steps, spec.replay.beta_start) if replay.tree is not None else 1.0
-    )
+    beta = beta_at(c.step, spec.schedule.total_steps, spec.replay.beta_start) if replay.prioritized else 1.0
     batch = replay.sample(spec.replay.batch_size, pieces.rng, beta)
     stats = pieces.agent.update(batch)
     if batch.slots is not None and stats.td_abs is not None:
@@ -344,11 +400,12 @@ class _Report:
     def game(self, game_return: float) -> None:
         self.recent_games.append(game_return)
 
-    def step(self, c: Counters, epsilon: float) -> None:
+    def step(self, c: Counters, before: int, epsilon: float) -> None:
+        """After the agent steps (before, c.step]: a metrics row when a log step is among them."""
         if self.bar is not None:
-            self.bar.update(1)
+            self.bar.update(c.step - before)
         total = self.spec.schedule.total_steps
-        if c.step % self.spec.schedule.log_every_steps != 0 and c.step != total:
+        if not _multiples(before, c.step, self.spec.schedule.log_every_steps) and c.step != total:
             return
         now = time.monotonic()
         steps_per_s = (c.step - self.window_step) / max(now - self.window_t, 1e-9)
@@ -392,9 +449,9 @@ def save(run: RunFolder, c: Counters, obs: np.ndarray, pieces: Pieces, keep_repl
     if torch.cuda.is_available():
         torch_rng["cuda"] = torch.cuda.get_rng_state_all()
     state = {
-        "counters": c.__dict__,
+        "counters": asdict(c),
         "rng": pieces.rng.bit_generator.state,
-        "env": pieces.env.get_state(),
+        "envs": [env.get_state() for env in pieces.envs],
         "action_map": ACTION_MAP,
     }
     arrays = {f"replay/{k}": v for k, v in pieces.replay.state_dict().items()}
@@ -439,7 +496,7 @@ def restore(
 ) -> tuple[Counters, np.ndarray]:
     """Put every piece back as it was at ``ckpt`` (the replay too, unless ``with_replay`` is
     false); returns the counters and current obs."""
-    refuse_unresumable(ckpt, pieces.env)
+    refuse_unresumable(ckpt, pieces.envs[0])
     agent = pieces.agent
     agent.load_state_dict(
         {part: ckpt_io.load_torch(ckpt, name, agent.device) for part, name in AGENT_FILES.items()}
@@ -455,8 +512,19 @@ def restore(
         pieces.replay.load_state_dict(replay_state)
     state = ckpt_io.load_state(ckpt)
     pieces.rng.bit_generator.state = state["rng"]
-    pieces.env.set_state(state["env"])
-    return Counters(**state["counters"]), ckpt_io.load_array(ckpt, "obs")
+    env_states = state["envs"] if "envs" in state else [state["env"]]  # "env": one game, older code
+    counters = Counters.from_state(state["counters"])
+    obs = ckpt_io.load_array(ckpt, "obs")
+    if obs.shape == pieces.envs[0].obs_shape:  # older code saved one game's observation alone
+        obs = obs[None]
+    if len(env_states) != len(pieces.envs) or len(counters.playing) != len(pieces.envs):
+        raise NotResumable(
+            f"{ckpt.path} holds {len(env_states)} games in play, the spec plays env.num_envs="
+            f"{len(pieces.envs)}"
+        )
+    for env, env_state in zip(pieces.envs, env_states, strict=True):
+        env.set_state(env_state)
+    return counters, obs
 
 
 def _progress_bar(enabled: bool | None, start: int, total: int) -> Any:

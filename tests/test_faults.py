@@ -33,15 +33,18 @@ def rows(run: RunFolder) -> list[dict]:
     return [json.loads(x) for x in run.metrics_jsonl.read_text().splitlines()]
 
 
-def test_a_corrupt_newest_checkpoint_costs_one_interval_not_the_run(tmp_path, caplog):
+@pytest.mark.parametrize("num_envs", [1, 2])
+def test_a_corrupt_newest_checkpoint_costs_one_interval_not_the_run(tmp_path, caplog, num_envs):
     """Item 1: with one kept replay, the newest checkpoint corrupt: resume from the older
-    checkpoint's weights (not step 0), refill the replay, keep the metrics up to that step."""
-    spec = ram_spec()
+    checkpoint's weights (not step 0), refill the replay, keep the metrics up to that step;
+    with two games side by side too (each game's replay lane refilled)."""
+    spec = ram_spec(env__num_envs=num_envs)
     run = RunFolder.of(tmp_path, spec.name, spec.seed)
     first = train(spec, run, should_stop=lambda step: step == 1_000)
     assert (first.status, first.step) == ("stopped", 1_000)
     assert [ck.verify(d).has_replay for d in ck.committed_dirs(run.checkpoints)] == [True, False]
-    flip_a_bit(run.checkpoint_dir(1_000) / "replay" / "frames.npy.zst")
+    lane = "lane-0/" if num_envs > 1 else ""
+    flip_a_bit(run.checkpoint_dir(1_000) / "replay" / f"{lane}frames.npy.zst")
     steps_before = {r["step"] for r in rows(run)}
 
     again = train(spec, run, should_stop=lambda step: step == 1_200)

@@ -54,12 +54,13 @@ def test_dqn_solves_cartpole(tmp_path, precision):
         "replay.n_step=3",
         "replay.prioritized=true",
         "agent.noisy=true",
+        "env.num_envs=4",
         "agent.double_dqn=true agent.dueling=true agent.noisy=true replay.n_step=3 replay.prioritized=true",
     ],
 )
 def test_each_agent_option_solves_cartpole(tmp_path, option):
     """Each of the paper's next steps, on alone, learns as the plain agent does (fp32, the
-    same seeds, the same bar)."""
+    same seeds, the same bar); parallel actors with four games side by side."""
     scores = learning.study(SEEDS, "fp32", tmp_path, tuple(option.split()))
     bests = [s.best for s in scores]
     print(f"{option}: best per seed {bests}")

@@ -51,6 +51,12 @@ def test_overrides_are_validated_like_the_file_and_seed_applies():
         (["env.observation=rgb"], "env.observation: Input should be 'image', 'ram' or 'cartpole'"),
         (["schedule.train_every=often"], "schedule.train_every: expected a number, got a string"),
         (["capacity"], "is not of the form dotted.path=value"),
+        (["env.num_envs=0"], "env.num_envs: Input should be greater than or equal to 1"),
+        (["env.num_envs=3"], "replay.capacity (2000) must be a multiple of env.num_envs (3)"),
+        (
+            ["env.num_envs=8", "schedule.log_every_steps=500"],
+            "schedule.log_every_steps (500) must be a multiple of env.num_envs (8)",
+        ),
     ],
 )
 def test_bad_specs_name_the_field(overrides, expected):
@@ -260,6 +266,7 @@ def _flat(d: dict, prefix: str = "") -> dict:
         ("image-noisy", {"agent.noisy"}),
         ("image-prioritized", {"replay.prioritized", "agent.learning_rate"}),
         ("image-50k-buffer-lr2.5e-4", {"agent.learning_rate"}),
+        ("image-parallel", {"env.num_envs"}),
         ("ram-50k-buffer-lr6.25e-5", {"agent.learning_rate", "agent.adam_eps"}),
         (
             "image-rainbow-lite",

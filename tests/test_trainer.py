@@ -36,6 +36,15 @@ OPTIONS = {  # each of the agent's and replay's options on, and all together
         "replay__n_step": 3,
         "replay__prioritized": "true",
     },
+    "parallel": {"env__num_envs": 4},  # four games, one replay lane each
+    "parallel-all": {
+        "env__num_envs": 2,
+        "agent__double_dqn": "true",
+        "agent__dueling": "true",
+        "agent__noisy": "true",
+        "replay__n_step": 3,
+        "replay__prioritized": "true",
+    },
 }
 
 
@@ -47,6 +56,7 @@ OPTIONS = {  # each of the agent's and replay's options on, and all together
         ("smoke-ram", "bf16", None),
         *[("smoke-ram", "fp32", option) for option in OPTIONS],
         ("smoke-image", "bf16", "all"),
+        ("smoke-image", "bf16", "parallel-all"),
     ],
 )
 def test_interrupted_and_resumed_equals_uninterrupted(tmp_path, monkeypatch, name, precision, option):
@@ -69,10 +79,11 @@ def test_interrupted_and_resumed_equals_uninterrupted(tmp_path, monkeypatch, nam
     straight = RunFolder.of(tmp_path / "a", spec.name, 0)
     assert train(spec, straight).status == "finished"
     resumed = RunFolder.of(tmp_path / "b", spec.name, 0)
-    first = train(spec, resumed, should_stop=stop_after(555))  # mid-interval, after updates began
-    assert (first.status, first.step) == ("stopped", 555)
-    second = train(spec, resumed, should_stop=stop_after(300))  # resumes at 555, stops at 855
-    assert (second.status, second.step) == ("stopped", 855)
+    n = spec.env.num_envs  # should_stop is asked after each step of all the games
+    first = train(spec, resumed, should_stop=stop_after(555 // n))  # mid-interval, updates began
+    assert (first.status, first.step) == ("stopped", 555 // n * n)
+    second = train(spec, resumed, should_stop=stop_after(300 // n))  # resumes there, stops later
+    assert (second.status, second.step) == ("stopped", 555 // n * n + 300 // n * n)
     assert train(spec, resumed).status == "finished"
     a, b = weights(straight, 1_200), weights(resumed, 1_200)
     assert all(torch.equal(a[k], b[k]) for k in a)
