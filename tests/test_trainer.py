@@ -156,3 +156,37 @@ def test_run_folder_layout(tmp_path):
     assert list(run.tensorboard.glob("events.out.tfevents.*"))
     kinds = {json.loads(x)["kind"] for x in run.metrics_jsonl.read_text().splitlines()}
     assert kinds == {"life", "game", "train"}
+
+
+def test_a_checkpoint_of_older_code_resumes_as_it_would_have(tmp_path):
+    """Checkpoints written before parallel games held the one game's counters at the top level,
+    its env state under "env" and its observation alone: a run folder started months ago
+    resumes from one exactly as an uninterrupted run goes on."""
+    from dqn_core import checkpoint as ck
+    from dqn_core import codec
+
+    spec = small_spec(
+        "smoke-ram",
+        schedule__total_steps=1_200,
+        schedule__learning_starts=300,
+        checkpoint__dense_every_steps=400,
+        checkpoint__dense_until_steps=1_200,
+        checkpoint__sparse_every_steps=400,
+    )
+    straight = RunFolder.of(tmp_path / "a", spec.name, 0)
+    train(spec, straight)
+    old = RunFolder.of(tmp_path / "b", spec.name, 0)
+    assert train(spec, old, should_stop=stop_after(555)).step == 555
+    folder = old.checkpoint_dir(555)
+    state = json.loads((folder / "state.json").read_text())
+    state["counters"].update(state["counters"].pop("playing")[0])  # the older layout
+    state["env"] = state.pop("envs")[0]
+    obs = ck.load_array(ck.verify(folder), "obs")[0]
+    manifest = ck.read_manifest(folder)
+    manifest["files"]["state.json"] = ck._write_file(folder / "state.json", json.dumps(state).encode())
+    manifest["files"]["obs" + codec.SUFFIX] = ck._write_file(folder / ("obs" + codec.SUFFIX), obs)
+    ck._write_manifest(folder, manifest)
+    assert ck.verify(folder).step == 555
+    assert train(spec, old).status == "finished"
+    a, b = weights(straight, 1_200), weights(old, 1_200)
+    assert all(torch.equal(a[k], b[k]) for k in a)
