@@ -24,7 +24,8 @@ MAX_EPISODE_STEPS ?=
 PUBLISHED ?= results/published
 PYTEST_ARGS ?=
 # make test runs test files side by side, a file per worker (pytest-xdist --dist loadfile: a
-# file's module fixtures are built once; the SLURM file keeps the one-node cluster to itself)
+# file's module fixtures are built once; the SLURM file keeps the one-node cluster to itself;
+# TEST_WORKERS=0: one process, e.g. for PYTEST_ARGS=--pdb)
 TEST_WORKERS ?= auto
 
 # User values reach the commands as environment variables ("$$VAR"), never pasted into the

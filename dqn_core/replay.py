@@ -29,6 +29,11 @@ import numpy as np
 from dqn_core.sum_tree import SumTree
 
 _FIELDS = ("frames", "actions", "rewards", "terminated", "truncated", "first", "last")
+STUCK_ROUNDS = 100  # redraw rounds without a valid slot before the replay checks it has one
+
+
+class EmptyReplay(RuntimeError):
+    """No stored slot may start a transition yet: a draw would never end."""
 
 
 @dataclass(frozen=True)
@@ -133,10 +138,22 @@ class ReplayBuffer:
         """Uniform over valid slots: draw with headroom, keep the valid ones (no Python loop over
         the batch; a redraw happens only when fewer than ``batch_size`` were valid)."""
         chosen = np.empty(0, dtype=np.int64)
+        rounds = 0
         while chosen.size < batch_size:
             draw = rng.integers(0, self.size, size=2 * batch_size)
             chosen = np.concatenate([chosen, draw[self.valid_mask(draw)]])
+            rounds += 1
+            if rounds == STUCK_ROUNDS and not chosen.size:
+                self.check_drawable()
         return chosen[:batch_size]
+
+    def check_drawable(self) -> None:
+        """Raise :class:`EmptyReplay` when no stored slot may start a transition."""
+        if not self.size or not self.valid_mask(np.arange(self.size)).any():
+            raise EmptyReplay(
+                f"the replay holds {self.size} slots and none may start a transition yet (each needs "
+                f"replay.n_step = {self.n_step} newer slots): raise schedule.learning_starts"
+            )
 
     def stacked(self, idx: np.ndarray) -> np.ndarray:
         """Observations ending at slots ``idx``: shape (B, stack, *frame) or (B, *frame)."""
@@ -174,9 +191,13 @@ class ReplayBuffer:
         prefix = (np.arange(batch_size) + rng.random(batch_size)) * (total / batch_size)
         idx = self.tree.find(np.minimum(prefix, np.nextafter(total, 0)))
         bad = ~self.valid_mask(idx)
+        rounds = 0
         while bad.any():
             idx[bad] = self.tree.find(rng.random(int(bad.sum())) * total)
             bad = ~self.valid_mask(idx)
+            rounds += 1
+            if rounds == STUCK_ROUNDS:
+                self.check_drawable()
         return idx
 
     def update_priorities(self, slots: np.ndarray, td_abs: np.ndarray) -> None:
@@ -367,13 +388,28 @@ class LanedReplay:
         sizes = np.array([lane.size for lane in self.lanes])
         ends = np.cumsum(sizes)
         lanes, slots = np.empty(0, np.int64), np.empty(0, np.int64)
+        rounds = 0
         while lanes.size < batch_size:
             g = rng.integers(0, ends[-1], size=2 * batch_size)
             lane = np.searchsorted(ends, g, side="right")
             slot = g - (ends[lane] - sizes[lane])
             ok = self._valid(lane, slot)
             lanes, slots = np.concatenate([lanes, lane[ok]]), np.concatenate([slots, slot[ok]])
+            rounds += 1
+            if rounds == STUCK_ROUNDS and not lanes.size:
+                self._check_drawable()
         return lanes[:batch_size], slots[:batch_size]
+
+    def _check_drawable(self) -> None:
+        """Raise :class:`EmptyReplay` unless some lane has a slot that may start a transition."""
+        errors = []
+        for lane in self.lanes:
+            try:
+                lane.check_drawable()
+                return
+            except EmptyReplay as e:
+                errors.append(e)
+        raise EmptyReplay(f"in every one of the {len(self.lanes)} games' lanes: {errors[0]}")
 
     def _totals(self) -> np.ndarray:
         return np.array([lane.tree.total for lane in self.lanes])  # type: ignore[union-attr]
@@ -397,9 +433,13 @@ class LanedReplay:
         total = float(self._totals().sum())
         lane, slot = self._find((np.arange(batch_size) + rng.random(batch_size)) * (total / batch_size))
         bad = ~self._valid(lane, slot)
+        rounds = 0
         while bad.any():
             lane[bad], slot[bad] = self._find(rng.random(int(bad.sum())) * total)
             bad = ~self._valid(lane, slot)
+            rounds += 1
+            if rounds == STUCK_ROUNDS:
+                self._check_drawable()
         return lane, slot
 
     def update_priorities(self, slots: np.ndarray, td_abs: np.ndarray) -> None:

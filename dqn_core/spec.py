@@ -201,6 +201,12 @@ class TrainingSpec(Frozen):
         if r.capacity < least:
             raise ValueError(f"replay.capacity ({r.capacity}) must be at least {least}")
         n = self.env.num_envs
+        if s.learning_starts < n * (r.n_step + 1):
+            raise ValueError(
+                f"schedule.learning_starts ({s.learning_starts}) must be at least env.num_envs x "
+                f"(replay.n_step + 1) = {n * (r.n_step + 1)}: each game's replay lane needs "
+                f"{r.n_step + 1} transitions before one can be drawn"
+            )
         if n > 1:
             if r.capacity % n or r.capacity // n < least:
                 raise ValueError(
@@ -208,16 +214,19 @@ class TrainingSpec(Frozen):
                     f"least {least} slots for each game's lane"
                 )
             c = self.checkpoint
-            for path, value in (
-                ("schedule.total_steps", s.total_steps),
-                ("schedule.log_every_steps", s.log_every_steps),
-                ("checkpoint.dense_every_steps", c.dense_every_steps),
-                ("checkpoint.dense_until_steps", c.dense_until_steps),
-                ("checkpoint.sparse_every_steps", c.sparse_every_steps),
-            ):
-                if value % n:
-                    raise ValueError(
-                        f"{path} ({value}) must be a multiple of env.num_envs ({n}): {n} games "
-                        f"step together, so only every {n}th agent step ends a step of all of them"
-                    )
+            wrong = [
+                f"{path} ({value})"
+                for path, value in (
+                    ("schedule.total_steps", s.total_steps),
+                    ("schedule.log_every_steps", s.log_every_steps),
+                    ("checkpoint.dense_every_steps", c.dense_every_steps),
+                    ("checkpoint.sparse_every_steps", c.sparse_every_steps),
+                )
+                if value % n
+            ]
+            if wrong:
+                raise ValueError(
+                    f"{', '.join(wrong)} must be multiples of env.num_envs ({n}): {n} games step "
+                    f"together, so only every {n}th agent step ends a step of all of them"
+                )
         return self

@@ -497,6 +497,14 @@ def restore(
     """Put every piece back as it was at ``ckpt`` (the replay too, unless ``with_replay`` is
     false); returns the counters and current obs."""
     refuse_unresumable(ckpt, pieces.envs[0])
+    state = ckpt_io.load_state(ckpt)
+    env_states = state["envs"] if "envs" in state else [state["env"]]  # "env": one game, older code
+    counters = Counters.from_state(state["counters"])
+    if len(env_states) != len(pieces.envs) or len(counters.playing) != len(pieces.envs):
+        raise NotResumable(
+            f"{ckpt.path} holds {len(env_states)} games in play, the spec plays env.num_envs="
+            f"{len(pieces.envs)}"
+        )
     agent = pieces.agent
     agent.load_state_dict(
         {part: ckpt_io.load_torch(ckpt, name, agent.device) for part, name in AGENT_FILES.items()}
@@ -510,20 +518,12 @@ def restore(
         for name, dst in replay_state.items():
             ckpt_io.load_array(ckpt, f"replay/{name}", out=dst)
         pieces.replay.load_state_dict(replay_state)
-    state = ckpt_io.load_state(ckpt)
     pieces.rng.bit_generator.state = state["rng"]
-    env_states = state["envs"] if "envs" in state else [state["env"]]  # "env": one game, older code
-    counters = Counters.from_state(state["counters"])
+    for env, env_state in zip(pieces.envs, env_states, strict=True):
+        env.set_state(env_state)
     obs = ckpt_io.load_array(ckpt, "obs")
     if obs.shape == pieces.envs[0].obs_shape:  # older code saved one game's observation alone
         obs = obs[None]
-    if len(env_states) != len(pieces.envs) or len(counters.playing) != len(pieces.envs):
-        raise NotResumable(
-            f"{ckpt.path} holds {len(env_states)} games in play, the spec plays env.num_envs="
-            f"{len(pieces.envs)}"
-        )
-    for env, env_state in zip(pieces.envs, env_states, strict=True):
-        env.set_state(env_state)
     return counters, obs
 
 

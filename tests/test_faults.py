@@ -103,7 +103,7 @@ def test_a_malformed_manifest_is_a_checkpoint_error(tmp_path, damage):
     assert ck.latest_verified(tmp_path, need_replay=False) is None
 
 
-def test_a_second_attempt_in_a_held_run_folder_touches_nothing(tmp_path, caplog):
+def test_a_second_attempt_in_a_held_run_folder_touches_nothing(tmp_path, caplog, monkeypatch):
     """Item 10: another process holds the run (a split brain after a requeue): this attempt
     neither records itself nor cleans or writes a checkpoint."""
     import subprocess
@@ -135,7 +135,7 @@ def test_a_second_attempt_in_a_held_run_folder_touches_nothing(tmp_path, caplog)
         job = TrainingJob(spec, str(tmp_path))
         import jobs.job
 
-        jobs.job.LOCK_WAIT_S = 1.0
+        monkeypatch.setattr(jobs.job, "LOCK_WAIT_S", 1.0)  # for this test only
         assert job() == "busy"
         assert time.monotonic() - t < 30
         assert sorted(p.name for p in run.root.rglob("*")) == before  # no ledger, no cleaning

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from dqn_core.replay import LanedReplay, ReplayBuffer
+from dqn_core.replay import EmptyReplay, LanedReplay, ReplayBuffer
 
 pytestmark = pytest.mark.unit
 
@@ -113,3 +113,11 @@ def test_one_lane_is_the_plain_replay_and_many_lanes_round_trip():
     x, y = many.sample(16, np.random.default_rng(6), 0.4), copy.sample(16, np.random.default_rng(6), 0.4)
     np.testing.assert_array_equal(x.obs, y.obs)
     np.testing.assert_array_equal(x.weights, y.weights)
+
+
+@pytest.mark.parametrize(("lanes", "alpha"), [(1, None), (1, 0.6), (3, None), (3, 0.6)])
+def test_a_replay_with_no_drawable_slot_says_so_instead_of_drawing_forever(lanes, alpha):
+    replay = _laned(lanes, 30, alpha=alpha, n_step=3)
+    _play(replay, 2, 100, np.random.default_rng(7))  # 2 slots a lane: none has 3 newer ones
+    with pytest.raises(EmptyReplay, match="none may start a transition yet"):
+        replay.sample(4, np.random.default_rng(8))

@@ -205,8 +205,14 @@ def test_a_warning_while_the_attempt_starts_does_not_kill_it(tmp_path):
     run = runs / "smoke-ram" / "seed-0"
     submit(runs)
     jid = job_id(run)
-    log_out = run / "logs" / jid / f"{jid}_0_log.out"
-    wait_for(log_out.exists, 120, "the job step to start", poll_s=0.02)  # srun made its log
-    subprocess.run(["scancel", "--signal=USR2", jid], check=True)
+
+    def step_started() -> bool:  # scancel --signal reaches job steps only: wait for srun's step
+        out = subprocess.run(
+            ["squeue", "-h", "--steps", "-j", jid, "-o", "%i"], capture_output=True, text=True
+        )
+        return f"{jid}.0" in out.stdout.split()
+
+    wait_for(step_started, 120, "the job step to start", poll_s=0.02)
+    subprocess.run(["scancel", "--signal=USR2", jid], check=True)  # Python is still importing
     # killed, the job would leave the queue with no ledger end at all
     wait_for(lambda: ends(run)[-1:] == ["finished"], 300, "the run to finish")
