@@ -23,10 +23,6 @@ BY ?= lives
 MAX_EPISODE_STEPS ?=
 PUBLISHED ?= results/published
 PYTEST_ARGS ?=
-# make test runs test files side by side, a file per worker (pytest-xdist --dist loadfile: a
-# file's module fixtures are built once; the SLURM file keeps the one-node cluster to itself;
-# TEST_WORKERS=0: one process, e.g. for PYTEST_ARGS=--pdb)
-TEST_WORKERS ?= auto
 
 # User values reach the commands as environment variables ("$$VAR"), never pasted into the
 # shell line: a quote, $ or ; in OVERRIDES is text for the spec parser, not shell syntax.
@@ -64,7 +60,7 @@ cancel: venv
 	@$(PY) -m jobs cancel $(RUN_ARGS)
 
 test: venv
-	$(PY) -m pytest -q -n $(TEST_WORKERS) --maxprocesses 4 --dist loadfile $(PYTEST_ARGS)
+	$(PY) -m pytest -q $(PYTEST_ARGS)
 
 test-unit: venv
 	$(PY) -m pytest -q -m unit $(PYTEST_ARGS)
