@@ -48,6 +48,16 @@ OPTIONS = {  # each of the agent's and replay's options on, and all together
 }
 
 
+# 1,200 steps, updates from 300, checkpoints every 400: a stop at 555 is mid-interval
+SHORT_RUN = {
+    "schedule__total_steps": 1_200,
+    "schedule__learning_starts": 300,
+    "checkpoint__dense_every_steps": 400,
+    "checkpoint__dense_until_steps": 1_200,
+    "checkpoint__sparse_every_steps": 400,
+}
+
+
 @pytest.mark.parametrize(
     ("name", "precision", "option"),
     [
@@ -68,12 +78,8 @@ def test_interrupted_and_resumed_equals_uninterrupted(tmp_path, monkeypatch, nam
     spec = small_spec(
         name,
         **OPTIONS.get(option or "", {}),
+        **SHORT_RUN,
         agent__precision=precision,
-        schedule__total_steps=1_200,
-        schedule__learning_starts=300,
-        checkpoint__dense_every_steps=400,
-        checkpoint__dense_until_steps=1_200,
-        checkpoint__sparse_every_steps=400,
         schedule__target_update_every=200,
     )
     straight = RunFolder.of(tmp_path / "a", spec.name, 0)
@@ -165,14 +171,7 @@ def test_a_checkpoint_of_older_code_resumes_as_it_would_have(tmp_path):
     from dqn_core import checkpoint as ck
     from dqn_core import codec
 
-    spec = small_spec(
-        "smoke-ram",
-        schedule__total_steps=1_200,
-        schedule__learning_starts=300,
-        checkpoint__dense_every_steps=400,
-        checkpoint__dense_until_steps=1_200,
-        checkpoint__sparse_every_steps=400,
-    )
+    spec = small_spec("smoke-ram", **SHORT_RUN)
     straight = RunFolder.of(tmp_path / "a", spec.name, 0)
     train(spec, straight)
     old = RunFolder.of(tmp_path / "b", spec.name, 0)
