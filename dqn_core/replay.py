@@ -21,7 +21,8 @@ A batch then carries its slots and importance weights (N P(i))^-beta over their 
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from collections.abc import Iterator
+from dataclasses import dataclass, fields, replace
 from typing import Literal
 
 import numpy as np
@@ -147,9 +148,13 @@ class ReplayBuffer:
                 self.check_drawable()
         return chosen[:batch_size]
 
+    def drawable(self) -> bool:
+        """Whether some stored slot may start a transition."""
+        return bool(self.size) and bool(self.valid_mask(np.arange(self.size)).any())
+
     def check_drawable(self) -> None:
         """Raise :class:`EmptyReplay` when no stored slot may start a transition."""
-        if not self.size or not self.valid_mask(np.arange(self.size)).any():
+        if not self.drawable():
             raise EmptyReplay(
                 f"the replay holds {self.size} slots and none may start a transition yet (each needs "
                 f"replay.n_step = {self.n_step} newer slots): raise schedule.learning_starts"
@@ -301,20 +306,19 @@ class ReplayBuffer:
 
 
 def _concat(batches: list[Batch]) -> Batch:
-    """The batches one after another, field by field."""
+    """The batches one after another, field by field (a field None in them stays None)."""
 
     def cat(name: str) -> np.ndarray | None:
         parts = [getattr(b, name) for b in batches]
         return None if parts[0] is None else np.concatenate(parts)
 
-    return Batch(
-        obs=np.concatenate([b.obs for b in batches]),
-        actions=np.concatenate([b.actions for b in batches]),
-        rewards=np.concatenate([b.rewards for b in batches]),
-        next_obs=np.concatenate([b.next_obs for b in batches]),
-        terminated=np.concatenate([b.terminated for b in batches]),
-        discounts=cat("discounts"),
-    )
+    return Batch(**{f.name: cat(f.name) for f in fields(Batch)})
+
+
+def _by_lane(lane: np.ndarray) -> Iterator[tuple[int, np.ndarray]]:
+    """Each lane drawn, with the mask of its draws."""
+    for k in np.unique(lane):
+        yield int(k), lane == k
 
 
 class LanedReplay:
@@ -339,22 +343,6 @@ class LanedReplay:
     def nbytes(self) -> int:
         return sum(lane.nbytes for lane in self.lanes)
 
-    def add(
-        self,
-        lane: int,
-        frame: np.ndarray,
-        action: int,
-        reward: float,
-        terminated: bool,
-        truncated: bool,
-        first: bool,
-    ) -> None:
-        """Store one transition of game ``lane`` (see :meth:`ReplayBuffer.add`)."""
-        self.lanes[lane].add(frame, action, reward, terminated, truncated, first)
-
-    def add_last(self, lane: int, frame: np.ndarray) -> None:
-        self.lanes[lane].add_last(frame)
-
     def sample(self, batch_size: int, rng: np.random.Generator, beta: float = 1.0) -> Batch:
         if len(self.lanes) == 1:
             return self.lanes[0].sample(batch_size, rng, beta)
@@ -364,13 +352,12 @@ class LanedReplay:
             lane, slot = self._draw_uniform(batch_size, rng)
         order = np.argsort(lane, kind="stable")  # lane by lane: one batch_at call per lane
         lane, slot = lane[order], slot[order]
-        parts = [self.lanes[k].batch_at(slot[lane == k]) for k in np.unique(lane)]
-        batch = _concat(parts)
+        batch = _concat([self.lanes[k].batch_at(slot[here]) for k, here in _by_lane(lane)])
         if not self.prioritized:
             return batch
         leaves = np.empty(lane.shape, dtype=np.float64)
-        for k in np.unique(lane):
-            leaves[lane == k] = self.lanes[k].tree.leaves[slot[lane == k]]  # type: ignore[union-attr]
+        for k, here in _by_lane(lane):
+            leaves[here] = self.lanes[k].tree.leaves[slot[here]]  # type: ignore[union-attr]
         probs = leaves / self._totals().sum()
         weights = (self.size * probs) ** -beta
         slots = lane * self.lane_capacity + slot
@@ -378,8 +365,7 @@ class LanedReplay:
 
     def _valid(self, lane: np.ndarray, slot: np.ndarray) -> np.ndarray:
         ok = np.zeros(lane.shape, dtype=bool)
-        for k in np.unique(lane):
-            here = lane == k
+        for k, here in _by_lane(lane):
             ok[here] = self.lanes[k].valid_mask(slot[here])
         return ok
 
@@ -402,14 +388,12 @@ class LanedReplay:
 
     def _check_drawable(self) -> None:
         """Raise :class:`EmptyReplay` unless some lane has a slot that may start a transition."""
-        errors = []
-        for lane in self.lanes:
-            try:
-                lane.check_drawable()
-                return
-            except EmptyReplay as e:
-                errors.append(e)
-        raise EmptyReplay(f"in every one of the {len(self.lanes)} games' lanes: {errors[0]}")
+        if not any(lane.drawable() for lane in self.lanes):
+            raise EmptyReplay(
+                f"the {len(self.lanes)} games' replay lanes hold {self.size} slots and none may start a "
+                f"transition yet (each needs replay.n_step = {self.lanes[0].n_step} newer slots in its "
+                "lane): raise schedule.learning_starts"
+            )
 
     def _totals(self) -> np.ndarray:
         return np.array([lane.tree.total for lane in self.lanes])  # type: ignore[union-attr]
@@ -422,8 +406,7 @@ class LanedReplay:
         lane = np.minimum(np.searchsorted(ends, mass, side="right"), len(totals) - 1)
         within = mass - (ends[lane] - totals[lane])
         slot = np.empty(lane.shape, np.int64)
-        for k in np.unique(lane):
-            here = lane == k
+        for k, here in _by_lane(lane):
             top = np.nextafter(totals[k], 0)
             slot[here] = self.lanes[k].tree.find(np.clip(within[here], 0, top))  # type: ignore[union-attr]
         return lane, slot
@@ -445,8 +428,7 @@ class LanedReplay:
     def update_priorities(self, slots: np.ndarray, td_abs: np.ndarray) -> None:
         lane, slot = np.divmod(np.asarray(slots), self.lane_capacity)
         td_abs = np.asarray(td_abs)
-        for k in np.unique(lane):
-            here = lane == k
+        for k, here in _by_lane(lane):
             self.lanes[k].update_priorities(slot[here], td_abs[here])
         top = max(lane.max_priority for lane in self.lanes)
         for one in self.lanes:  # new transitions in every lane enter at the joint maximum

@@ -226,12 +226,11 @@ def _train(
                 epsilon = 0.0  # the network's noise explores
             actions = agent.act_all(obs, epsilon, rng)
             before = c.step
-            for k, env in enumerate(envs):
-                result = env.step(int(actions[k]))
-                replay.add(
-                    k,
+            for k, (env, lane, action) in enumerate(zip(envs, replay.lanes, actions.tolist(), strict=True)):
+                result = env.step(action)
+                lane.add(
                     env.newest_frame(obs[k]),
-                    int(actions[k]),
+                    action,
                     result.reward,
                     result.life_lost,
                     result.truncated,
@@ -338,7 +337,7 @@ def _count_step(
     if not (result.game_over or result.truncated):
         return result.obs
     env = pieces.envs[k]
-    pieces.replay.add_last(k, env.newest_frame(result.obs))
+    pieces.replay.lanes[k].add_last(env.newest_frame(result.obs))
     c.games += 1
     report.game(g.game_return)
     metrics.write(

@@ -27,10 +27,12 @@ def _play(replay: LanedReplay, steps: int, game_steps: int, rng: np.random.Gener
     for _ in range(steps):
         for k in range(lanes):
             value = (k + 1) * 40 + length[k] % 40
-            replay.add(k, np.full(2, value, np.uint8), int(rng.integers(3)), 1.0, False, False, start[k])
+            replay.lanes[k].add(
+                np.full(2, value, np.uint8), int(rng.integers(3)), 1.0, False, False, start[k]
+            )
             start[k], length[k] = False, length[k] + 1
             if length[k] == game_steps + k:  # the games end at different times
-                replay.add_last(k, np.full(2, (k + 1) * 40 + 39, np.uint8))
+                replay.lanes[k].add_last(np.full(2, (k + 1) * 40 + 39, np.uint8))
                 start[k], length[k] = True, 0
 
 
