@@ -33,6 +33,7 @@ from dqn_core import checkpoint as ck
 from dqn_core import machine, trainer
 from dqn_core.envs import CartPoleEnv
 from dqn_core.run_folder import RunFolder
+from dqn_core.spec import TrainingSpec
 from jobs.catalogue import load_experiment
 
 SOLVED_RETURN = 195.0  # CartPole-v1's classic "solved" mean return
@@ -48,6 +49,7 @@ class SeedScore:
     by_step: dict[int, float]  # checkpoint step -> mean greedy return over EVAL_GAMES
     wall_s: float
     log: str = ""  # what the trainer logged (it names the precision it trained in)
+    stopped_at_step: int | None = None  # stopped once solved (the test), else None: it ran on
 
     @property
     def best(self) -> float:
@@ -74,23 +76,70 @@ def greedy_returns(net: torch.nn.Module, games: int, seed: int) -> list[float]:
     return returns
 
 
-def train_and_score(seed: int, precision: str, root: Path, overrides: tuple[str, ...] = ()) -> SeedScore:
-    """Train the cartpole experiment for ``seed`` in ``root`` and score each checkpoint."""
+def _score(spec: TrainingSpec, ckpt: ck.Checkpoint) -> float:
+    """A checkpoint's mean greedy return over EVAL_GAMES. The network is built under a forked
+    RNG, so scoring between training steps leaves the run's own draws untouched."""
+    with torch.random.fork_rng(devices=[]):
+        net = trainer.build_network(spec, 2, (4,))
+    net.load_state_dict(ck.load_torch(ckpt, "model"))
+    net.eval()  # as the analysis plays: noisy layers with their mean weights
+    return float(np.mean(greedy_returns(net, EVAL_GAMES, EVAL_SEED)))
+
+
+class _StopWhenSolved:
+    """The trainer's ``should_stop``: scores each checkpoint as soon as it is written, and stops
+    the run at the first one that reaches the bar. The seed's verdict (its best checkpoint
+    reaches the bar) is then decided, and the steps it trained are those of the full run (the
+    same draws), so the check costs only the training it needs."""
+
+    def __init__(self, spec: TrainingSpec, run: RunFolder) -> None:
+        self.spec, self.run = spec, run
+        self.every_steps = spec.checkpoint.dense_every_steps  # cartpole: dense to the end
+        self.by_step: dict[int, float] = {}
+        self._multiples_seen = 0
+
+    def __call__(self, step: int) -> bool:
+        # called after each step, before that step's checkpoint is written: the one written at
+        # a multiple of every_steps is there from the next call on
+        written = (step - 1) // self.every_steps
+        if written == self._multiples_seen:
+            return False
+        self._multiples_seen = written
+        newest = ck.latest_verified(self.run.checkpoints, need_replay=False)
+        if newest is None or newest.step in self.by_step:
+            return False
+        self.by_step[newest.step] = _score(self.spec, newest)
+        return self.by_step[newest.step] >= SOLVED_RETURN
+
+
+def train_and_score(
+    seed: int,
+    precision: str,
+    root: Path,
+    overrides: tuple[str, ...] = (),
+    stop_when_solved: bool = False,
+) -> SeedScore:
+    """Train the cartpole experiment for ``seed`` in ``root`` and score each checkpoint; with
+    ``stop_when_solved``, only up to the first checkpoint that reaches the bar."""
     spec = load_experiment("cartpole", seed=seed, overrides=[f"agent.precision={precision}", *overrides])
     run = RunFolder.of(root, spec.name, spec.seed)
+    if spec.checkpoint.dense_until_steps < spec.schedule.total_steps:
+        raise ValueError("the learning check scores dense checkpoints: dense_until_steps >= total_steps")
+    watch = _StopWhenSolved(spec, run)
     t = time.monotonic()
-    outcome = trainer.train(spec, run, progress_bar=False)
+    should_stop = watch if stop_when_solved else lambda step: False
+    outcome = trainer.train(spec, run, should_stop=should_stop, progress_bar=False)
     wall_s = time.monotonic() - t
-    if outcome.status != "finished":
+    if outcome.status not in ("finished", "stopped"):
         raise RuntimeError(f"cartpole seed {seed} did not finish: {outcome}")
-    by_step = {}
-    for d in sorted(ck.committed_dirs(run.checkpoints), key=lambda p: p.name):
+    by_step = dict(watch.by_step)
+    for d in ck.committed_dirs(run.checkpoints):
         c = ck.verify(d)
-        net = trainer.build_network(spec, 2, (4,))
-        net.load_state_dict(ck.load_torch(c, "model"))
-        net.eval()  # as the analysis plays: noisy layers with their mean weights
-        by_step[c.step] = float(np.mean(greedy_returns(net, EVAL_GAMES, EVAL_SEED)))
-    return SeedScore(seed, precision, by_step, wall_s)
+        stop_checkpoint = outcome.status == "stopped" and c.step == outcome.step
+        if c.step not in by_step and not stop_checkpoint:
+            by_step[c.step] = _score(spec, c)
+    stopped_at_step = outcome.step if outcome.status == "stopped" else None
+    return SeedScore(seed, precision, dict(sorted(by_step.items())), wall_s, stopped_at_step=stopped_at_step)
 
 
 class _Lines(logging.Handler):
@@ -105,7 +154,12 @@ class _Lines(logging.Handler):
 
 
 def _train_and_score_here(
-    seed: int, precision: str, root: Path, overrides: tuple[str, ...], mutant_name: str
+    seed: int,
+    precision: str,
+    root: Path,
+    overrides: tuple[str, ...],
+    mutant_name: str,
+    stop_when_solved: bool,
 ) -> SeedScore:
     """One seed, in a worker process of its own (it patches the process): bf16 forced on (the
     learning test measures it on every CPU), the mutant applied, the trainer's log kept."""
@@ -114,7 +168,7 @@ def _train_and_score_here(
     logging.getLogger("dqn_core").addHandler(lines)
     logging.getLogger("dqn_core").setLevel(logging.INFO)
     with mutant(mutant_name):
-        score = train_and_score(seed, precision, root, overrides)
+        score = train_and_score(seed, precision, root, overrides, stop_when_solved)
     return replace(score, log="\n".join(lines.lines))
 
 
@@ -125,6 +179,7 @@ def study(
     overrides: tuple[str, ...] = (),
     mutant_name: str = "none",
     workers: int | None = None,
+    stop_when_solved: bool = False,
 ) -> list[SeedScore]:
     """Every seed trained and scored, ``workers`` at a time (default: one per usable core; the
     cartpole experiment trains on one thread). Always in worker processes, each a fresh
@@ -134,7 +189,9 @@ def study(
     if workers is not None and workers < 1:
         raise ValueError(f"workers must be at least 1, got {workers}")
     workers = workers or min(len(seeds), len(os.sched_getaffinity(0)))
-    jobs = [(s, precision, root / f"{precision}-{s}", overrides, mutant_name) for s in seeds]
+    jobs = [
+        (s, precision, root / f"{precision}-{s}", overrides, mutant_name, stop_when_solved) for s in seeds
+    ]
     with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
         return list(pool.map(_train_and_score_here, *zip(*jobs, strict=True)))
 
@@ -176,6 +233,11 @@ def main() -> None:
     p.add_argument("--mutant", default="none", choices=MUTANTS)
     p.add_argument("--overrides", default="", help="dotted overrides of the cartpole spec, for tuning")
     p.add_argument("--workers", type=int, default=None, help="seeds trained at once (default: one per core)")
+    p.add_argument(
+        "--stop-when-solved",
+        action="store_true",
+        help="as the test does: stop each seed at its first checkpoint that reaches the bar",
+    )
     a = p.parse_args()
     if a.workers is not None and a.workers < 1:
         p.error(f"--workers: at least 1, got {a.workers}")
@@ -188,11 +250,13 @@ def main() -> None:
     # without bf16 units
     with tempfile.TemporaryDirectory() as tmp:
         for precision in a.precision.split(","):
-            scores = study(seeds, precision, Path(tmp), tuple(a.overrides.split()), a.mutant, a.workers)
+            overrides = tuple(a.overrides.split())
+            scores = study(seeds, precision, Path(tmp), overrides, a.mutant, a.workers, a.stop_when_solved)
             for s in scores:
                 steps = " ".join(f"{v:.0f}" for _, v in sorted(s.by_step.items()))
+                end = f"stopped at step {s.stopped_at_step}" if s.stopped_at_step else f"final {s.final:.1f}"
                 print(
-                    f"{a.mutant} {precision} seed {s.seed}: best {s.best:.1f} final {s.final:.1f} "
+                    f"{a.mutant} {precision} seed {s.seed}: best {s.best:.1f} {end} "
                     f"({s.wall_s:.0f} s) by checkpoint: {steps}"
                 )
             print(

@@ -1,9 +1,10 @@
 """Learning is proven by learning: the same agent and trainer solve CartPole-v1.
 
 Four seeds per precision, judged together by the lower median of their best checkpoints (each
-scored over 20 greedy games): three of the four must reach the bar, so one unlucky run on one
-CPU's kernels does not decide the verdict. The seeds train side by side in worker processes,
-one per core (four seeds on two cores take the time of two rounds, as three would).
+scored over 20 greedy games as soon as it is written): three of the four must reach the bar, so
+one unlucky run on one CPU's kernels does not decide the verdict. A seed stops at its first
+checkpoint that reaches the bar: its verdict is decided there, and the steps before are the
+full run's. The seeds train side by side in worker processes, one per core.
 ``python -m bench.learning --mutant ...`` shows this check failing for a broken agent (no
 target sync, the terminal mask ignored, the TD error's sign flipped): README, Tests.
 """
@@ -15,7 +16,9 @@ import pytest
 import torch
 
 from bench import learning
+from dqn_core import checkpoint as ck
 from dqn_core import trainer
+from dqn_core.run_folder import RunFolder
 from jobs.catalogue import load_experiment
 
 pytestmark = pytest.mark.slow
@@ -27,7 +30,7 @@ SEEDS = [0, 1, 2, 3]
 def test_dqn_solves_cartpole(tmp_path, precision):
     """fp32 is the reference; bf16 is the fast path, which must learn just as well. bf16 is
     forced on, so it is tested on CPUs the trainer would keep in fp32 (an MLP is cheap there)."""
-    scores = learning.study(SEEDS, precision, tmp_path)
+    scores = learning.study(SEEDS, precision, tmp_path, stop_when_solved=True)
     for s in scores:  # each run trained in the precision asked for, and said so
         assert f"({precision})" in s.log, s.log
     untrained = []  # each seed's starting network (one init in five scores ~90: judged together too)
@@ -61,9 +64,33 @@ def test_dqn_solves_cartpole(tmp_path, precision):
 def test_each_agent_option_solves_cartpole(tmp_path, option):
     """Each of the paper's next steps, on alone, learns as the plain agent does (fp32, the
     same seeds, the same bar); parallel actors with four games side by side."""
-    scores = learning.study(SEEDS, "fp32", tmp_path, tuple(option.split()))
+    scores = learning.study(SEEDS, "fp32", tmp_path, tuple(option.split()), stop_when_solved=True)
     bests = [s.best for s in scores]
     print(f"{option}: best per seed {bests}")
     for s in scores:
         print(f"  seed {s.seed}: by checkpoint step {s.by_step}")
     assert learning.median_best(scores) >= learning.SOLVED_RETURN, bests
+
+
+def test_scoring_checkpoints_mid_run_leaves_the_run_as_it_was(tmp_path, monkeypatch):
+    """The early stop is sound only if scoring a checkpoint between steps changes nothing the
+    run draws (noisy nets draw from torch's RNG): a run scored at 2,500 steps holds the same
+    5,000-step weights as a run never watched; and a bar met stops the run right there."""
+    overrides = ("schedule.total_steps=5000", "agent.noisy=true", "replay.prioritized=true")
+    monkeypatch.setattr(learning, "SOLVED_RETURN", float("inf"))  # scored, never solved
+    watched = learning.train_and_score(0, "fp32", tmp_path / "watched", overrides, stop_when_solved=True)
+    plain = learning.train_and_score(0, "fp32", tmp_path / "plain", overrides)
+    assert watched.stopped_at_step is None and plain.stopped_at_step is None
+    assert sorted(watched.by_step) == [2_500, 5_000] and watched.by_step == plain.by_step
+
+    def weights_at(root, step):
+        run = RunFolder.of(root, "cartpole", 0)
+        c = next(ck.verify(d) for d in ck.committed_dirs(run.checkpoints) if ck.verify(d).step == step)
+        return ck.load_torch(c, "model")
+
+    a, b = weights_at(tmp_path / "watched", 5_000), weights_at(tmp_path / "plain", 5_000)
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+    monkeypatch.setattr(learning, "SOLVED_RETURN", 0.0)  # the first checkpoint solves it
+    stopped = learning.train_and_score(0, "fp32", tmp_path / "stopped", overrides, stop_when_solved=True)
+    assert stopped.stopped_at_step == 2_501 and stopped.by_step == {2_500: plain.by_step[2_500]}
