@@ -19,7 +19,7 @@ import os
 import statistics
 import tempfile
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from concurrent.futures import ProcessPoolExecutor
 from contextlib import contextmanager
 from dataclasses import dataclass, replace
@@ -49,7 +49,8 @@ class SeedScore:
     by_step: dict[int, float]  # checkpoint step -> mean greedy return over EVAL_GAMES
     wall_s: float
     log: str = ""  # what the trainer logged (it names the precision it trained in)
-    stopped_at_step: int | None = None  # stopped once solved (the test), else None: it ran on
+    # stopped once solved (the test: then ``final`` is the checkpoint that solved it), else None
+    stopped_at_step: int | None = None
 
     @property
     def best(self) -> float:
@@ -99,17 +100,19 @@ class _StopWhenSolved:
         self._multiples_seen = 0
 
     def __call__(self, step: int) -> bool:
-        # called after each step, before that step's checkpoint is written: the one written at
-        # a multiple of every_steps is there from the next call on
+        """Called after each step, before that step's checkpoint is written: the checkpoint at
+        a multiple of every_steps is scored at the next call (one step, or N games' steps,
+        later), and a True makes the trainer write one more checkpoint there and stop."""
         written = (step - 1) // self.every_steps
         if written == self._multiples_seen:
             return False
         self._multiples_seen = written
-        newest = ck.latest_verified(self.run.checkpoints, need_replay=False)
-        if newest is None or newest.step in self.by_step:
+        folder = self.run.checkpoint_dir(written * self.every_steps)
+        if not folder.is_dir():  # before this attempt (a resumed folder): nothing new to score
             return False
-        self.by_step[newest.step] = _score(self.spec, newest)
-        return self.by_step[newest.step] >= SOLVED_RETURN
+        c = ck.verify(folder, deep=False)  # sizes only: load_torch reads the weights whole
+        self.by_step[c.step] = _score(self.spec, c)
+        return self.by_step[c.step] >= SOLVED_RETURN
 
 
 def train_and_score(
@@ -123,11 +126,11 @@ def train_and_score(
     ``stop_when_solved``, only up to the first checkpoint that reaches the bar."""
     spec = load_experiment("cartpole", seed=seed, overrides=[f"agent.precision={precision}", *overrides])
     run = RunFolder.of(root, spec.name, spec.seed)
-    if spec.checkpoint.dense_until_steps < spec.schedule.total_steps:
-        raise ValueError("the learning check scores dense checkpoints: dense_until_steps >= total_steps")
+    if stop_when_solved and spec.checkpoint.dense_until_steps < spec.schedule.total_steps:
+        raise ValueError("stop_when_solved watches dense checkpoints: dense_until_steps >= total_steps")
     watch = _StopWhenSolved(spec, run)
     t = time.monotonic()
-    should_stop = watch if stop_when_solved else lambda step: False
+    should_stop: Callable[[int], bool] = watch if stop_when_solved else lambda step: False
     outcome = trainer.train(spec, run, should_stop=should_stop, progress_bar=False)
     wall_s = time.monotonic() - t
     if outcome.status not in ("finished", "stopped"):

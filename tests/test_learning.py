@@ -10,6 +10,7 @@ target sync, the terminal mask ignored, the TD error's sign flipped): README, Te
 """
 
 import statistics
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -18,7 +19,7 @@ import torch
 from bench import learning
 from dqn_core import checkpoint as ck
 from dqn_core import trainer
-from dqn_core.run_folder import RunFolder
+from dqn_core.run_folder import RunFolder, checkpoint_name
 from jobs.catalogue import load_experiment
 
 pytestmark = pytest.mark.slow
@@ -72,25 +73,39 @@ def test_each_agent_option_solves_cartpole(tmp_path, option):
     assert learning.median_best(scores) >= learning.SOLVED_RETURN, bests
 
 
+def _files_but_counters(root: Path, step: int) -> dict[str, str]:
+    """A checkpoint's files by sha256, but state.json (its counters hold the wall time)."""
+    c = ck.verify(RunFolder.of(root, "cartpole", 0).checkpoint_dir(step))
+    return {rel: meta["sha256"] for rel, meta in c.manifest["files"].items() if rel != "state.json"}
+
+
 def test_scoring_checkpoints_mid_run_leaves_the_run_as_it_was(tmp_path, monkeypatch):
     """The early stop is sound only if scoring a checkpoint between steps changes nothing the
-    run draws (noisy nets draw from torch's RNG): a run scored at 2,500 steps holds the same
-    5,000-step weights as a run never watched; and a bar met stops the run right there."""
+    run draws (noisy nets draw from torch's RNG): a run scored at 2,500 steps, while it goes on,
+    holds the same 5,000-step checkpoint as a run never watched; and a bar met stops the run at
+    the step after that checkpoint, with one game or four."""
     overrides = ("schedule.total_steps=5000", "agent.noisy=true", "replay.prioritized=true")
+    scored_mid_run = []
+    score = learning._score
+
+    def recording_score(spec, c):
+        later = c.path.parent / checkpoint_name(5_000)
+        scored_mid_run.append((c.step, not later.exists()))
+        return score(spec, c)
+
+    monkeypatch.setattr(learning, "_score", recording_score)
     monkeypatch.setattr(learning, "SOLVED_RETURN", float("inf"))  # scored, never solved
     watched = learning.train_and_score(0, "fp32", tmp_path / "watched", overrides, stop_when_solved=True)
+    assert scored_mid_run[0] == (2_500, True)  # by the watch, while the run went on
     plain = learning.train_and_score(0, "fp32", tmp_path / "plain", overrides)
     assert watched.stopped_at_step is None and plain.stopped_at_step is None
     assert sorted(watched.by_step) == [2_500, 5_000] and watched.by_step == plain.by_step
-
-    def weights_at(root, step):
-        run = RunFolder.of(root, "cartpole", 0)
-        c = next(ck.verify(d) for d in ck.committed_dirs(run.checkpoints) if ck.verify(d).step == step)
-        return ck.load_torch(c, "model")
-
-    a, b = weights_at(tmp_path / "watched", 5_000), weights_at(tmp_path / "plain", 5_000)
-    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    assert _files_but_counters(tmp_path / "watched", 5_000) == _files_but_counters(tmp_path / "plain", 5_000)
 
     monkeypatch.setattr(learning, "SOLVED_RETURN", 0.0)  # the first checkpoint solves it
     stopped = learning.train_and_score(0, "fp32", tmp_path / "stopped", overrides, stop_when_solved=True)
     assert stopped.stopped_at_step == 2_501 and stopped.by_step == {2_500: plain.by_step[2_500]}
+    four = learning.train_and_score(
+        0, "fp32", tmp_path / "four", (*overrides, "env.num_envs=4"), stop_when_solved=True
+    )
+    assert four.stopped_at_step == 2_504 and sorted(four.by_step) == [2_500]
