@@ -56,6 +56,7 @@ def make_eval_env(spec: ExperimentSpec, protocol: Protocol) -> Any:
         e.frame_stack,
         protocol.max_episode_steps,
         e.stack_padding,  # the agent sees a game's first stack as it did in training
+        e.fire_after_life_loss,  # and a lost life's next ball comes as it did in training
     )
 
 

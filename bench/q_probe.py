@@ -33,7 +33,16 @@ def probe_states(run: Path, spec: ExperimentSpec, count: int) -> tuple[np.ndarra
     if latest is None:
         raise SystemExit(f"{run}: no checkpoint with a replay to draw states from")
     e = spec.env
-    env = make_env(e.observation, spec.seed, e.noop_max, e.frame_skip, e.frame_stack, None, e.stack_padding)
+    env = make_env(
+        e.observation,
+        spec.seed,
+        e.noop_max,
+        e.frame_skip,
+        e.frame_stack,
+        None,
+        e.stack_padding,
+        e.fire_after_life_loss,
+    )
     # with parallel games (env.num_envs) the states come from the first game's replay lane
     prefix = "replay/lane-0/" if e.num_envs > 1 else "replay/"
     replay = ReplayBuffer(

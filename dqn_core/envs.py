@@ -70,7 +70,9 @@ class BreakoutEnv:
     """ALE Breakout from screen (84x84 grey, max-pool, skip 4, stack 4) or from RAM (128 bytes).
 
     A reset starts a new game and presses FIRE. The RAM variant presses FIRE after each lost life
-    too, since FIRE is not among its actions. ``max_episode_steps`` truncates a game (None: never).
+    too, since FIRE is not among its actions; ``fire_after_life_loss`` does so for the image
+    variant (a policy that never picks FIRE would otherwise wait forever for the next ball).
+    ``max_episode_steps`` truncates a game (None: never).
     """
 
     def __init__(
@@ -82,6 +84,7 @@ class BreakoutEnv:
         frame_stack: int = 4,
         max_episode_steps: int | None = None,
         stack_padding: StackPadding = "zeros",
+        fire_after_life_loss: bool = False,
     ) -> None:
         import ale_py
         import gymnasium as gym
@@ -93,6 +96,7 @@ class BreakoutEnv:
         self.noop_max = noop_max
         self.max_episode_steps = max_episode_steps
         self.stack_padding = stack_padding
+        self.fire_after_life_loss = fire_after_life_loss or observation == "ram"
         self._actions = IMAGE_ACTIONS if observation == "image" else RAM_ACTIONS
         self.num_actions = len(self._actions)
         obs_type = "grayscale" if observation == "image" else "ram"
@@ -158,7 +162,7 @@ class BreakoutEnv:
         lives = self.ale.lives()
         life_lost = lives < self._lives
         self._lives = lives
-        if life_lost and not game_over and self._pre is None:
+        if life_lost and not game_over and self.fire_after_life_loss:
             fire_reward, game_over = self._raw_step(FIRE)
             reward += fire_reward
         self._episode_steps += 1
@@ -293,8 +297,18 @@ def make_env(
     frame_stack: int = 4,
     max_episode_steps: int | None = None,
     stack_padding: StackPadding = "zeros",
+    fire_after_life_loss: bool = False,
 ) -> BreakoutEnv | CartPoleEnv:
     """Build the environment an ``env.observation`` names."""
     if observation == "cartpole":
         return CartPoleEnv(seed, max_episode_steps)
-    return BreakoutEnv(observation, seed, noop_max, frame_skip, frame_stack, max_episode_steps, stack_padding)
+    return BreakoutEnv(
+        observation,
+        seed,
+        noop_max,
+        frame_skip,
+        frame_stack,
+        max_episode_steps,
+        stack_padding,
+        fire_after_life_loss,
+    )

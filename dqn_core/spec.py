@@ -57,6 +57,13 @@ class EnvSpec(Frozen):
         description="How a game's first image stack is filled: zeros (Dopamine, SB3) or the first "
         "frame repeated (gym's FrameStack, which the paper used). Evaluation pads as training did.",
     )
+    fire_after_life_loss: bool = Field(
+        False,
+        description="Press FIRE after each lost life (image; the RAM agent always does, its actions "
+        "have no FIRE). The paper's image agent must learn to serve; with noisy nets (epsilon 0) a "
+        "greedy policy that never picks FIRE stalls the game for good. Evaluation serves as "
+        "training did.",
+    )
     num_envs: int = Field(
         1,
         ge=1,

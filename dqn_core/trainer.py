@@ -137,6 +137,7 @@ def build(spec: TrainingSpec, device: torch.device) -> Pieces:
             e.frame_stack,
             e.max_episode_steps,
             e.stack_padding,
+            e.fire_after_life_loss,
         )
         for k in range(e.num_envs)
     ]
@@ -319,6 +320,12 @@ def _start(spec: TrainingSpec, run: RunFolder, pieces: Pieces) -> tuple[Counters
     return Counters.fresh(len(pieces.envs)), _reset_all(pieces)
 
 
+# A game this long is no longer a game being played: the evaluation protocol's cap (27,000
+# agent steps, 108k frames: Machado et al. 2018). Training games are not cut unless the spec
+# says so; the log says it once per game.
+STALL_WARN_STEPS = 27_000
+
+
 def _count_step(
     c: Counters, k: int, result: StepResult, pieces: Pieces, metrics: MetricsLog, report: _Report
 ) -> np.ndarray:
@@ -330,6 +337,14 @@ def _count_step(
     g.game_return += result.reward
     g.game_steps += 1
     g.game_start = False
+    if g.game_steps == STALL_WARN_STEPS:
+        log.warning(
+            "game %d has run %d agent steps without ending (at step %d): the policy may be stuck, "
+            "e.g. never serving after a lost life (env.fire_after_life_loss, env.max_episode_steps)",
+            c.games + 1,
+            g.game_steps,
+            c.step,
+        )
     if result.life_lost:
         c.lives_lost += 1
         metrics.write("life", c.step, life_return=g.life_return, lives_lost=c.lives_lost)

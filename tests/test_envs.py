@@ -95,6 +95,25 @@ def test_life_loss_ends_a_training_episode_but_not_the_game():
     assert first_loss is not None
 
 
+def test_fire_after_life_loss_serves_the_next_ball_for_a_policy_that_never_fires():
+    """A NOOP-only policy (a greedy one that never picks FIRE): the image game waits after its
+    first lost life for good, unless the env serves; with it, the lives run out."""
+
+    def lives_lost_in(env, steps):
+        env.reset()
+        lost = 0
+        for _ in range(steps):
+            r = env.step(0)
+            lost += r.life_lost
+            if r.game_over:
+                return lost, True
+        return lost, False
+
+    assert lives_lost_in(BreakoutEnv("image", seed=3), 2_000) == (1, False)
+    assert lives_lost_in(BreakoutEnv("image", seed=3, fire_after_life_loss=True), 2_000) == (5, True)
+    assert lives_lost_in(BreakoutEnv("ram", seed=3), 2_000) == (5, True)  # RAM always serves
+
+
 def test_unclipped_rewards_and_truncation():
     env = BreakoutEnv("ram", seed=0, max_episode_steps=50)
     env.reset()

@@ -189,3 +189,19 @@ def test_a_checkpoint_of_older_code_resumes_as_it_would_have(tmp_path):
     assert train(spec, old).status == "finished"
     a, b = weights(straight, 1_200), weights(old, 1_200)
     assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_a_game_that_runs_past_the_evaluation_cap_is_reported_once(tmp_path, monkeypatch, caplog):
+    """A stalled game (a greedy policy that never serves) would otherwise fill the replay with
+    one frame in silence: the log names it when it reaches the cap, once per game."""
+    monkeypatch.setattr(trainer, "STALL_WARN_STEPS", 40)  # random play's games run ~200 steps
+    spec = small_spec("smoke-ram", schedule__total_steps=400, schedule__learning_starts=100)
+    run = RunFolder.of(tmp_path, spec.name, 0)
+    train(spec, run)
+    warnings = [r.getMessage() for r in caplog.records if "without ending" in r.getMessage()]
+    rows = [json.loads(line) for line in run.metrics_jsonl.read_text().splitlines()]
+    ended_long = sum(1 for r in rows if r["kind"] == "game" and r["game_steps"] >= 40)
+    counters = json.loads((run.checkpoint_dir(400) / "state.json").read_text())["counters"]
+    in_play_long = sum(1 for g in counters["playing"] if g["game_steps"] >= 40)
+    assert warnings[0].startswith("game 1 has run 40 agent steps without ending")
+    assert len(warnings) == ended_long + in_play_long >= 1
