@@ -337,12 +337,14 @@ def _count_step(
     g.game_return += result.reward
     g.game_steps += 1
     g.game_start = False
-    if g.game_steps == STALL_WARN_STEPS:
+    if g.game_steps == STALL_WARN_STEPS and not (result.game_over or result.truncated):
         log.warning(
-            "game %d has run %d agent steps without ending (at step %d): the policy may be stuck, "
-            "e.g. never serving after a lost life (env.fire_after_life_loss, env.max_episode_steps)",
+            "game %d has run %d agent steps without ending (game lane %d, at step %d): the policy "
+            "may be stuck, e.g. never serving after a lost life (env.fire_after_life_loss, "
+            "env.max_episode_steps)",
             c.games + 1,
             g.game_steps,
+            k,
             c.step,
         )
     if result.life_lost:

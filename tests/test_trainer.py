@@ -200,7 +200,7 @@ def test_a_game_that_runs_past_the_evaluation_cap_is_reported_once(tmp_path, mon
     train(spec, run)
     warnings = [r.getMessage() for r in caplog.records if "without ending" in r.getMessage()]
     rows = [json.loads(line) for line in run.metrics_jsonl.read_text().splitlines()]
-    ended_long = sum(1 for r in rows if r["kind"] == "game" and r["game_steps"] >= 40)
+    ended_long = sum(1 for r in rows if r["kind"] == "game" and r["game_steps"] > 40)  # not at 40
     counters = json.loads((run.checkpoint_dir(400) / "state.json").read_text())["counters"]
     in_play_long = sum(1 for g in counters["playing"] if g["game_steps"] >= 40)
     assert warnings[0].startswith("game 1 has run 40 agent steps without ending")
