@@ -175,6 +175,15 @@ def test_noisy_linear_factorised_noise_fresh_in_training_and_none_in_eval():
     noisy_out = layer(torch.eye(6))  # row i: column i of the noisy weight, plus the noisy bias
     weight = (noisy_out - (layer.bias_mu + layer.bias_sigma * e_out)).T
     torch.testing.assert_close(weight, layer.weight_mu + layer.weight_sigma * torch.outer(e_out, e_in))
+    # and its gradients are those of that weight: d/d mu_w = g^T x, d/d sigma_w = that * e_out e_in^T
+    torch.manual_seed(7)
+    layer(x).pow(2).sum().backward()
+    torch.manual_seed(7)
+    w = (layer.weight_mu + layer.weight_sigma * torch.outer(e_out, e_in)).detach().requires_grad_()
+    bias = (layer.bias_mu + layer.bias_sigma * e_out).detach()
+    torch.nn.functional.linear(x, w, bias).pow(2).sum().backward()
+    torch.testing.assert_close(layer.weight_mu.grad, w.grad)
+    torch.testing.assert_close(layer.weight_sigma.grad, w.grad * torch.outer(e_out, e_in))
     layer.eval()
     assert torch.equal(layer(x), mean) and torch.equal(layer(x), layer(x))  # noise-free
     net = build_q_network("image", 4, (4, 84, 84), (16,), dueling=True, noisy=True)
