@@ -47,9 +47,11 @@ class NoisyLinear(nn.Module):
         e_out = self._f(torch.randn(self.out_features, device=dev))
         # x (mu_w + sigma_w * e_out e_in^T)^T = x mu_w^T + ((x * e_in) sigma_w^T) * e_out: the
         # same sum without building the noisy weight, 3.8x faster for one observation and 11%
-        # for a batch of 32 with its backward on the 3136x512 layer (fp32, AMX Xeon).
+        # for a batch of 32 with its backward on the 3136x512 layer (fp32, AMX Xeon). The noise
+        # takes x's dtype, so under bf16 autocast the layer stays bf16 as a plain linear does.
         bias = self.bias_mu + self.bias_sigma * e_out
         mean = nn.functional.linear(x, self.weight_mu, bias)
+        e_in, e_out = e_in.to(x.dtype), e_out.to(x.dtype)
         return mean + nn.functional.linear(x * e_in, self.weight_sigma) * e_out
 
 

@@ -175,15 +175,29 @@ def test_noisy_linear_factorised_noise_fresh_in_training_and_none_in_eval():
     noisy_out = layer(torch.eye(6))  # row i: column i of the noisy weight, plus the noisy bias
     weight = (noisy_out - (layer.bias_mu + layer.bias_sigma * e_out)).T
     torch.testing.assert_close(weight, layer.weight_mu + layer.weight_sigma * torch.outer(e_out, e_in))
-    # and its gradients are those of that weight: d/d mu_w = g^T x, d/d sigma_w = that * e_out e_in^T
+    # the forward draws exactly those two noise vectors (a checkpoint's RNG state resumes it)
     torch.manual_seed(7)
-    layer(x).pow(2).sum().backward()
+    layer(x)
+    after_forward = torch.random.get_rng_state()
     torch.manual_seed(7)
+    torch.randn(6), torch.randn(3)
+    assert torch.equal(torch.random.get_rng_state(), after_forward)
+    # and its gradients are those of that weight and bias, for the parameters and the input
+    xg = x.clone().requires_grad_()
+    torch.manual_seed(7)
+    layer(xg).pow(2).sum().backward()
     w = (layer.weight_mu + layer.weight_sigma * torch.outer(e_out, e_in)).detach().requires_grad_()
-    bias = (layer.bias_mu + layer.bias_sigma * e_out).detach()
-    torch.nn.functional.linear(x, w, bias).pow(2).sum().backward()
+    b = (layer.bias_mu + layer.bias_sigma * e_out).detach().requires_grad_()
+    xr = x.clone().requires_grad_()
+    torch.nn.functional.linear(xr, w, b).pow(2).sum().backward()
+    torch.testing.assert_close(xg.grad, xr.grad)
     torch.testing.assert_close(layer.weight_mu.grad, w.grad)
     torch.testing.assert_close(layer.weight_sigma.grad, w.grad * torch.outer(e_out, e_in))
+    torch.testing.assert_close(layer.bias_mu.grad, b.grad)
+    torch.testing.assert_close(layer.bias_sigma.grad, b.grad * e_out)
+    # under the update's bf16 autocast it stays bf16, as a plain linear layer does
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        assert layer(x.bfloat16()).dtype == torch.nn.functional.linear(x, layer.weight_mu).dtype
     layer.eval()
     assert torch.equal(layer(x), mean) and torch.equal(layer(x), layer(x))  # noise-free
     net = build_q_network("image", 4, (4, 84, 84), (16,), dueling=True, noisy=True)
