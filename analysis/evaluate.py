@@ -19,7 +19,7 @@ import numpy as np
 import torch
 
 from analysis.protocol import Protocol
-from dqn_core.envs import make_env
+from dqn_core.envs import env_of, make_env
 from dqn_core.networks import build_q_network, place
 from jobs.spec import ExperimentSpec
 
@@ -47,17 +47,9 @@ def load_network(spec: ExperimentSpec, model_state: dict[str, Any], device: torc
 
 
 def make_eval_env(spec: ExperimentSpec, protocol: Protocol) -> Any:
-    e = spec.env
-    return make_env(
-        e.observation,
-        0,
-        protocol.noop_max,
-        e.frame_skip,
-        e.frame_stack,
-        protocol.max_episode_steps,
-        e.stack_padding,  # the agent sees a game's first stack as it did in training
-        e.fire_after_life_loss,  # and a lost life's next ball comes as it did in training
-    )
+    # the stack padding and the serve after a lost life as in training; the protocol's own
+    # no-op starts and cap
+    return env_of(spec.env, 0, protocol.noop_max, protocol.max_episode_steps)
 
 
 def evaluate(

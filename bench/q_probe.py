@@ -21,7 +21,7 @@ import torch
 
 from dqn_core import checkpoint as ck
 from dqn_core import trainer
-from dqn_core.envs import make_env
+from dqn_core.envs import env_of
 from dqn_core.replay import ReplayBuffer
 from jobs.spec import ExperimentSpec
 
@@ -33,16 +33,7 @@ def probe_states(run: Path, spec: ExperimentSpec, count: int) -> tuple[np.ndarra
     if latest is None:
         raise SystemExit(f"{run}: no checkpoint with a replay to draw states from")
     e = spec.env
-    env = make_env(
-        e.observation,
-        spec.seed,
-        e.noop_max,
-        e.frame_skip,
-        e.frame_stack,
-        None,
-        e.stack_padding,
-        e.fire_after_life_loss,
-    )
+    env = env_of(e, spec.seed, e.noop_max, None)
     # with parallel games (env.num_envs) the states come from the first game's replay lane
     prefix = "replay/lane-0/" if e.num_envs > 1 else "replay/"
     replay = ReplayBuffer(

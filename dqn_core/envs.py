@@ -9,9 +9,12 @@ from __future__ import annotations
 
 import base64
 from dataclasses import dataclass
-from typing import Any, Literal, Protocol
+from typing import TYPE_CHECKING, Any, Literal, Protocol
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from dqn_core.spec import EnvSpec
 
 Observation = Literal["image", "ram", "cartpole"]
 # How a game's first stack is filled before it holds ``frame_stack`` frames: "zeros" (Dopamine,
@@ -311,4 +314,19 @@ def make_env(
         max_episode_steps,
         stack_padding,
         fire_after_life_loss,
+    )
+
+
+def env_of(e: EnvSpec, seed: int, noop_max: int, max_episode_steps: int | None) -> BreakoutEnv | CartPoleEnv:
+    """The game an ``EnvSpec`` describes, as training, evaluation and the probes all build it:
+    the caller sets only what they choose apart (the seed, the no-op starts, the cap)."""
+    return make_env(
+        e.observation,
+        seed,
+        noop_max,
+        e.frame_skip,
+        e.frame_stack,
+        max_episode_steps,
+        e.stack_padding,
+        e.fire_after_life_loss,
     )

@@ -21,7 +21,7 @@ import torch
 
 from dqn_core import checkpoint as ckpt_io
 from dqn_core.agent import DQNAgent, UpdateStats
-from dqn_core.envs import ACTION_MAP, BreakoutEnv, CartPoleEnv, StepResult, make_env
+from dqn_core.envs import ACTION_MAP, BreakoutEnv, CartPoleEnv, StepResult, env_of
 from dqn_core.machine import keep_freed_memory, pick_device, precision_for, usable_threads
 from dqn_core.metrics import MetricsLog, atomic_write_text, format_duration
 from dqn_core.networks import build_q_network
@@ -128,19 +128,7 @@ def env_seed(seed: int, game: int) -> int:
 def build(spec: TrainingSpec, device: torch.device) -> Pieces:
     """The composition root: envs, networks, agent, replay and the run's RNG."""
     e = spec.env
-    envs = [
-        make_env(
-            e.observation,
-            env_seed(spec.seed, k),
-            e.noop_max,
-            e.frame_skip,
-            e.frame_stack,
-            e.max_episode_steps,
-            e.stack_padding,
-            e.fire_after_life_loss,
-        )
-        for k in range(e.num_envs)
-    ]
+    envs = [env_of(e, env_seed(spec.seed, k), e.noop_max, e.max_episode_steps) for k in range(e.num_envs)]
     env = envs[0]
     online = build_network(spec, env.num_actions, env.obs_shape)
     target = build_network(spec, env.num_actions, env.obs_shape)
