@@ -1,19 +1,25 @@
 """``python -m analysis evaluate|compare|videos|publish`` (the Makefile's analyze, compare, videos,
 publish).
 
-The only place of the analysis stage that reads argv. User mistakes end in one message and
-exit status 2.
+The only place of the analysis stage that reads argv. Exit status: 0 done; 1 some run could
+not be analysed (named; the others were), the SLURM analysis job failed, or an OS error (one
+line); 2 a user's mistake (one message, nothing written). Any other exception is a bug and
+keeps its traceback (status 1).
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import sys
 from pathlib import Path
 
+EXIT_FAILED = 1  # some run could not be analysed, an analysis job failed, or an OS error
 EXIT_USAGE = 2
+# Upper bounds of the protocol: beyond them an evaluation only allocates until the machine
+# runs out of memory (every episode's actions are kept, up to the step cap each)
+MAX_EPISODES = 100_000
+MAX_EPISODE_STEPS = 1_000_000
 
 
 class UsageError(Exception):
@@ -23,25 +29,45 @@ class UsageError(Exception):
 def _protocol(args: argparse.Namespace):
     from analysis.protocol import Protocol
 
-    try:
-        episodes = int(args.episodes)
-        max_steps = int(args.max_episode_steps)
-    except ValueError:
-        raise UsageError(
-            f"EPISODES={args.episodes!r} / max episode steps {args.max_episode_steps!r}: "
-            "expected positive integers"
-        ) from None
-    if episodes < 1 or max_steps < 1:
-        raise UsageError(f"EPISODES must be >= 1 (got {episodes}); max episode steps >= 1 (got {max_steps})")
+    episodes = _count(args.episodes, "EPISODES", MAX_EPISODES)
+    max_steps = _count(args.max_episode_steps, "MAX_EPISODE_STEPS", MAX_EPISODE_STEPS)
     return Protocol(episodes=episodes, max_episode_steps=max_steps)
 
 
+def _count(text: object, name: str, most: int) -> int:
+    """A positive integer in plain ASCII digits, at most ``most``."""
+    from dqn_core.spec import shown
+
+    raw = str(text)
+    if not (raw.isascii() and raw.isdigit()) or len(raw) > len(str(most)) or not 1 <= int(raw) <= most:
+        raise UsageError(f"{name}={shown(raw)}: expected positive integers, from 1 to {most}")
+    return int(raw)
+
+
 def _seed(args: argparse.Namespace) -> int | None:
+    """``SEED``, read as ``make submit`` reads it (``jobs.__main__.parse_seed``)."""
+    from jobs.__main__ import parse_seed
+    from jobs.catalogue import SpecError
+
     if args.seed in (None, ""):
         return None
-    if not str(args.seed).isdigit():
-        raise UsageError(f"SEED={args.seed!r}: expected a non-negative integer")
-    return int(args.seed)
+    try:
+        return parse_seed(str(args.seed))
+    except SpecError as e:
+        raise UsageError(str(e)) from None
+
+
+def _folder(text: str, name: str, example: str, writable: bool = False) -> Path:
+    """``RUNS``, ``RESULTS`` or ``PUBLISHED``, checked as ``make submit`` checks ``RUNS``
+    (``jobs.__main__.runs_root_of``: not a file, no dangling symlink, and where ``writable``
+    a folder can be made there, tried and undone), before any evaluation is spent."""
+    from jobs.__main__ import runs_root_of
+    from jobs.catalogue import SpecError
+
+    try:
+        return runs_root_of(text, writable, name, example)
+    except SpecError as e:
+        raise UsageError(str(e)) from None
 
 
 def _exp(args: argparse.Namespace) -> str:
@@ -69,15 +95,16 @@ def _known(runs: Path) -> str:
 def cmd_evaluate(args: argparse.Namespace) -> int:
     import pyarrow.compute as pc
 
-    from analysis import plots, tables
-    from analysis.analyze import analyze, runs_of
+    from analysis import plots, science, tables
+    from analysis.analyze import UnreadableSpec, analyze, runs_of, spec_of
     from dqn_core import checkpoint as ck
-    from jobs.spec import CLUSTERS, ExperimentSpec
+    from jobs.spec import CLUSTERS
 
-    runs_root, results = Path(args.runs), Path(args.results)
     protocol = _protocol(args)
     seed = _seed(args)
     args.exp = _exp(args)
+    runs_root = _folder(args.runs, "RUNS", "runs")
+    results = _folder(args.results, "RESULTS", "results", writable=True)
     if not runs_of(runs_root, args.exp, seed):
         raise UsageError(
             f"no runs of EXP={args.exp!r}{'' if seed is None else f' SEED={seed}'} under {runs_root}; "
@@ -89,10 +116,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         from dqn_core.run_folder import experiment_logs
         from jobs.submit import submit_command
 
-        # this same evaluation, run in place on a node, with the first run's resources
-        spec = ExperimentSpec.model_validate(
-            json.loads(runs_of(runs_root, args.exp, seed)[0].spec_path.read_text())
-        )
+        # this same evaluation, run in place on a node, with the first readable run's resources
+        spec = _first_spec(runs_of(runs_root, args.exp, seed))
         command = [sys.executable, "-m", "analysis", "evaluate", "--exp", args.exp, "--runs", str(runs_root)]
         command += ["--results", str(results), "--episodes", str(protocol.episodes)]
         command += ["--max-episode-steps", str(protocol.max_episode_steps), "--cluster", "debug"]
@@ -102,16 +127,28 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         try:
             job_id, log_path = submit_command(command, spec, log_dir, f"analyze-{args.exp}", args.wait)
         except RuntimeError as e:  # submitit's FailedJobError (sbatch refused) or a failed job
-            raise UsageError(f"the analysis job did not run: {' '.join(str(e).split())[:400]}") from None
+            why = " ".join(str(e).split())[:400]
+            if "failed during processing" in str(e) or type(e).__name__ == "UncompletedJobError":
+                print(f"error: the analysis job failed: {why}", file=sys.stderr)
+                return EXIT_FAILED
+            raise UsageError(f"the analysis job did not run: {why}") from None
         print(f"submitted analysis job {job_id}; log: {log_path}")
         return 0
     report = analyze(runs_root, results, args.exp, seed, protocol)
     summary = tables.read(results, "summary", protocol.protocol_id)
     mine = summary.filter(pc.equal(summary["experiment"], args.exp)) if summary.num_rows else summary
+    try:
+        science.refuse_mixed(mine, [args.exp], results)
+    except science.MixedScience as e:  # the rows are written; only the pooled curves are refused
+        print(f"warning: no learning curves written: {e}", file=sys.stderr)
+        mine = mine.slice(0, 0)
     if mine.num_rows:
         plots.learning_curves(mine, args.exp, results / "plots")
         for run in runs_of(runs_root, args.exp, seed):  # Q-values along the newest checkpoint's best episode
-            spec = ExperimentSpec.model_validate(json.loads(run.spec_path.read_text()))
+            try:
+                spec = spec_of(run)
+            except UnreadableSpec:  # in report.bad_runs already
+                continue
             if spec.env.observation == "cartpole":
                 continue
             newest = ck.latest_verified(run.checkpoints, need_replay=False)
@@ -124,7 +161,27 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         f"{report.skipped_done} already done, {report.skipped_bad} failed verification; tables under "
         f"{results}/episodes and {results}/summary, plots under {results}/plots"
     )
-    return 0
+    return _bad_runs(report.bad_runs)
+
+
+def _first_spec(runs: list):
+    """The spec of the first run whose spec.json reads (a SLURM analysis job's resources)."""
+    from analysis.analyze import UnreadableSpec, spec_of
+
+    errors = []
+    for run in runs:
+        try:
+            return spec_of(run)
+        except UnreadableSpec as e:
+            errors.append(str(e))
+    raise UsageError(f"no run has a readable spec.json: {'; '.join(errors)[:600]}")
+
+
+def _bad_runs(bad: list[str]) -> int:
+    """Name every run that could not be analysed (the others were): exit status 1 if any."""
+    for why in bad:
+        print(f"error: not analysed: {why}", file=sys.stderr)
+    return EXIT_FAILED if bad else 0
 
 
 def cmd_compare(args: argparse.Namespace) -> int:
@@ -137,6 +194,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
     if args.by not in BUDGETS:
         raise UsageError(f"BY={args.by!r}: choose one of {', '.join(BUDGETS)}")
     protocol = _protocol(args)
+    _folder(args.results, "RESULTS", "results", writable=True)
     try:
         print(compare(Path(args.results), experiments, args.by, protocol.protocol_id))
     except LookupError as e:
@@ -149,20 +207,24 @@ def cmd_compare(args: argparse.Namespace) -> int:
 
 def cmd_videos(args: argparse.Namespace) -> int:
     from analysis import tables
-    from analysis.analyze import runs_of
+    from analysis.analyze import UnreadableSpec, runs_of, spec_of
     from analysis.videos import videos_for_checkpoint
-    from jobs.spec import ExperimentSpec
 
-    runs_root, results = Path(args.runs), Path(args.results)
     protocol = _protocol(args)
     seed = _seed(args)
     args.exp = _exp(args)
+    runs_root = _folder(args.runs, "RUNS", "runs")
+    results = _folder(args.results, "RESULTS", "results", writable=True)
     runs = runs_of(runs_root, args.exp, seed)
     if not runs:
         raise UsageError(f"no runs of EXP={args.exp!r} under {runs_root}; runs there: {_known(runs_root)}")
-    count = 0
+    count, bad = 0, []
     for run in runs:
-        spec = ExperimentSpec.model_validate(json.loads(run.spec_path.read_text()))
+        try:
+            spec = spec_of(run)
+        except UnreadableSpec as e:  # the other runs' videos are made; this one is named
+            bad.append(str(e))
+            continue
         part = tables.partition_dir(results, "episodes", spec.name, spec.seed)
         steps = sorted(int(p.name.split("-")[1]) for p in part.glob(f"ckpt-*-{protocol.protocol_id}.parquet"))
         if not steps:
@@ -174,7 +236,7 @@ def cmd_videos(args: argparse.Namespace) -> int:
                 print(path)
                 count += 1
     print(f"{count} videos under {results}/videos")
-    return 0
+    return _bad_runs(bad)
 
 
 def cmd_publish(args: argparse.Namespace) -> int:
@@ -187,7 +249,9 @@ def cmd_publish(args: argparse.Namespace) -> int:
         _exp(argparse.Namespace(exp=exp, runs=args.runs))
     if not args.out:
         raise UsageError("PUBLISHED is empty: name the folder to publish into (default results/published)")
-    out = Path(args.out)
+    _folder(args.runs, "RUNS", "runs")
+    _folder(args.results, "RESULTS", "results")
+    out = _folder(args.out, "PUBLISHED", "results/published", writable=True)
     if out.resolve() == Path(args.results).resolve():
         raise UsageError(f"PUBLISHED={args.out!r} must differ from RESULTS")
     try:
@@ -241,6 +305,10 @@ def main(argv: list[str] | None = None) -> int:
     except UsageError as e:
         print(f"error: {e}", file=sys.stderr)
         return EXIT_USAGE
+    except OSError as e:  # the machine's, not the code's: a full disk, a permission, a lost mount
+        print(f"error: {type(e).__name__}: {' '.join(str(e).split())[:400]}", file=sys.stderr)
+        return EXIT_FAILED
+    # any other exception is a bug: its traceback goes to stderr (the job's log), status 1
 
 
 if __name__ == "__main__":

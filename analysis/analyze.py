@@ -7,7 +7,7 @@ import logging
 import os
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -32,10 +32,24 @@ class AnalyzeReport:
     skipped_done: int = 0
     skipped_bad: int = 0
     episodes: int = 0
+    bad_runs: list[str] = field(default_factory=list)  # runs not analysed: why, naming the file
+
+
+class UnreadableSpec(Exception):
+    """A run folder's spec.json is empty, torn or no longer a valid spec."""
 
 
 def runs_of(runs_root: Path, experiment: str, seed: int | None) -> list[RunFolder]:
     return find_runs(runs_root, experiment, seed)
+
+
+def spec_of(run: RunFolder) -> ExperimentSpec:
+    """The run's spec, or :class:`UnreadableSpec` naming its file (never a traceback)."""
+    try:
+        return ExperimentSpec.model_validate(json.loads(run.spec_path.read_text()))
+    except (OSError, ValueError) as e:  # JSONDecodeError, UnicodeDecodeError, ValidationError
+        why = " ".join(str(e).split())[:300]
+        raise UnreadableSpec(f"{run.spec_path} is empty, torn or not a valid spec ({why})") from None
 
 
 def checkpoint_keys(spec: ExperimentSpec, c: ck.Checkpoint, protocol: Protocol) -> dict[str, object]:
@@ -47,10 +61,13 @@ def checkpoint_keys(spec: ExperimentSpec, c: ck.Checkpoint, protocol: Protocol) 
         "train_wall_s": float(counters["train_wall_s"]),
         "checkpoint_sha256": c.manifest["files"]["model.pt"]["sha256"],
         "protocol_id": protocol.protocol_id,
+        "spec_digest": spec.science_digest(),
     }
 
 
-def episodes_table(keys: dict[str, object], episodes: list[Episode], protocol: Protocol) -> pa.Table:
+def episodes_table(
+    keys: dict[str, object], episodes: list[Episode], protocol: Protocol, science: dict
+) -> pa.Table:
     n = len(episodes)
     cols = {k: [v] * n for k, v in keys.items()}
     cols.update(
@@ -62,16 +79,16 @@ def episodes_table(keys: dict[str, object], episodes: list[Episode], protocol: P
         truncated=[e.truncated for e in episodes],
         actions=[np.asarray(e.actions, np.uint8).tobytes() for e in episodes],
     )
-    return pa.table(cols, schema=tables.with_metadata(tables.EPISODES_SCHEMA, protocol))
+    return pa.table(cols, schema=tables.with_metadata(tables.EPISODES_SCHEMA, protocol, science))
 
 
-def summary_table(keys: dict[str, object], episodes: pa.Table, protocol: Protocol) -> pa.Table:
+def summary_table(keys: dict[str, object], episodes: pa.Table, protocol: Protocol, science: dict) -> pa.Table:
     stats = tables.summarize_rewards(
         episodes["reward"].to_numpy(), episodes["truncated"].to_numpy(), seed=int(keys["checkpoint_step"])
     )  # type: ignore[call-overload]
     row = {**keys, **stats}
     return pa.table(
-        {k: [v] for k, v in row.items()}, schema=tables.with_metadata(tables.SUMMARY_SCHEMA, protocol)
+        {k: [v] for k, v in row.items()}, schema=tables.with_metadata(tables.SUMMARY_SCHEMA, protocol, science)
     )
 
 
@@ -94,7 +111,12 @@ def analyze(
         raise FileNotFoundError(f"no runs of {experiment!r} under {runs_root}")
     bar_on = sys.stderr.isatty() if progress_bar is None else progress_bar
     for run in runs:
-        spec = ExperimentSpec.model_validate(json.loads(run.spec_path.read_text()))
+        try:
+            spec = spec_of(run)
+        except UnreadableSpec as e:  # the other runs are analysed; the caller names this one
+            log.error("not analysed: %s", e)
+            report.bad_runs.append(str(e))
+            continue
         todo = []
         for d in sorted(ck.committed_dirs(run.checkpoints), key=lambda p: p.name):
             try:
@@ -133,9 +155,9 @@ def analyze(
                     f"{spec.name} seed {spec.seed} step {c.step} ({n}/{len(todo)})",
                     workers,
                 )
-                tables.write_once(episodes_table(keys, episodes, protocol), episodes_path)
+                tables.write_once(episodes_table(keys, episodes, protocol, spec.science()), episodes_path)
             ep_table = pq.read_table(episodes_path)
-            tables.write_once(summary_table(keys, ep_table, protocol), summary_path)
+            tables.write_once(summary_table(keys, ep_table, protocol, spec.science()), summary_path)
             rewards = ep_table["reward"].to_numpy()
             log.info(
                 "%s seed %d step %d: mean %.1f min %.1f max %.1f over %d episodes",

@@ -17,7 +17,7 @@ import pyarrow as pa
 import pyarrow.csv as pacsv
 import pyarrow.parquet as pq
 
-from analysis import tables
+from analysis import science, tables
 from analysis.protocol import LITERATURE, human_normalized
 
 BUDGETS = {
@@ -165,6 +165,7 @@ def compare(results_root: Path, experiments: list[str], by: str, protocol_id: st
     if by not in BUDGETS:
         raise ValueError(f"BY={by!r}: choose one of {', '.join(BUDGETS)}")
     summary = tables.read(results_root, "summary", protocol_id)
+    science.refuse_mixed(summary, experiments, results_root)
     matched = matched_budgets(summary, experiments, by)
     literature = against_literature(summary, experiments)
     md_matched = markdown_matched(matched, experiments, by)

@@ -19,7 +19,7 @@ from pathlib import Path
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
-from analysis import plots, tables
+from analysis import plots, science, tables
 from analysis.analyze import runs_of
 from analysis.compare import BUDGETS, compare
 from analysis.protocol import Protocol
@@ -30,6 +30,9 @@ from dqn_core.run_folder import RunFolder
 from jobs.spec import ExperimentSpec
 
 EPISODES_MAX_BYTES = 5 * 2**20  # per run: the episodes (with their actions) above this stay out
+# Written into every publication: the mark that lets a later publish replace the folder. A folder
+# without it is someone else's (run folders, tables, notes) and is never replaced.
+MARKER = ".publication.json"
 
 
 @dataclass
@@ -122,10 +125,13 @@ def publish(
     exported = out_root / "runs"
     if exported == runs_root or runs_root in exported.parents or exported in runs_root.parents:
         raise LookupError(f"PUBLISHED={out_root} would put its runs/ in or over RUNS={runs_root}")
+    refuse_foreign_target(out_root, runs_root, results.resolve())
     build = out_root.with_name(f".tmp-{out_root.name}-{os.getpid()}")
     shutil.rmtree(build, ignore_errors=True)
     try:
         out = _publish_into(runs_root, results, experiments, build, protocol)
+        marker = {"kind": "publication", "experiments": experiments, "protocol_id": protocol.protocol_id}
+        (build / MARKER).write_text(json.dumps(marker) + "\n")
         old = out_root.with_name(f".old-{out_root.name}-{os.getpid()}")
         if out_root.exists():
             out_root.rename(old)
@@ -139,6 +145,29 @@ def publish(
     return out
 
 
+def refuse_foreign_target(out_root: Path, runs_root: Path, results: Path) -> None:
+    """LookupError unless ``out_root`` is absent, an empty folder, or a publication of ours
+    (it holds :data:`MARKER`) with neither RUNS nor RESULTS inside it: publish replaces the
+    folder whole, so anything else in it would be deleted."""
+    for name, root in (("RUNS", runs_root), ("RESULTS", results)):
+        if root == out_root or out_root in root.parents:
+            raise LookupError(
+                f"PUBLISHED={out_root} contains {name}={root}: publishing replaces that folder whole; "
+                "choose a PUBLISHED outside it (default results/published)"
+            )
+    if not out_root.exists() and not out_root.is_symlink():
+        return
+    if not out_root.is_dir() or out_root.is_symlink():
+        raise LookupError(f"PUBLISHED={out_root} is not a folder (a file or a link): nothing touched")
+    if (out_root / MARKER).is_file() or not any(out_root.iterdir()):
+        return
+    raise LookupError(
+        f"PUBLISHED={out_root} holds files that make publish did not write (no {MARKER}); publishing "
+        "replaces the folder whole, so it is refused and nothing was touched: name a new or empty "
+        "folder, or an earlier publication"
+    )
+
+
 def _publish_into(
     runs_root: Path, results: Path, experiments: list[str], out_root: Path, protocol: Protocol
 ) -> Published:
@@ -150,6 +179,7 @@ def _publish_into(
         for run in runs:
             publish_run(run, results, out_root, protocol, out)
     summary = tables.read(out_root, "summary", protocol.protocol_id)
+    science.refuse_mixed(summary, experiments, out_root)
     for experiment in experiments:
         mine = summary.filter(pc.equal(summary["experiment"], experiment))
         out.files += plots.learning_curves(mine, experiment, out_root / "plots")

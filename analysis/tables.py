@@ -12,6 +12,8 @@ write a checkpoint's rows twice.
 
 from __future__ import annotations
 
+import json
+import logging
 import os
 import subprocess
 import uuid
@@ -26,6 +28,8 @@ import pyarrow.parquet as pq
 
 from analysis.protocol import Protocol, human_normalized
 
+log = logging.getLogger(__name__)
+
 KEY_FIELDS = [
     pa.field("checkpoint_step", pa.int64(), nullable=False),
     pa.field("checkpoint_frames", pa.int64(), nullable=False),
@@ -33,6 +37,9 @@ KEY_FIELDS = [
     pa.field("train_wall_s", pa.float64(), nullable=False),
     pa.field("checkpoint_sha256", pa.string(), nullable=False),
     pa.field("protocol_id", pa.string(), nullable=False),
+    # the digest of the science the run was trained under (TrainingSpec.science_digest): results
+    # of different science are never pooled under one name; null in rows written before it
+    pa.field("spec_digest", pa.string(), nullable=False),
 ]
 EPISODES_SCHEMA = pa.schema(
     [
@@ -79,8 +86,20 @@ def code_version() -> str:
         return "unknown"
 
 
-def with_metadata(schema: pa.Schema, protocol: Protocol) -> pa.Schema:
-    return schema.with_metadata({"protocol": protocol.to_json(), "code_version": code_version()})
+def with_metadata(schema: pa.Schema, protocol: Protocol, science: dict | None = None) -> pa.Schema:
+    """``schema`` with the protocol, the code version and the run's science (the spec sections
+    its ``spec_digest`` is the digest of: what names the fields two digests differ in)."""
+    meta = {"protocol": protocol.to_json(), "code_version": code_version()}
+    if science is not None:
+        meta["science"] = json.dumps(science, sort_keys=True)
+    return schema.with_metadata(meta)
+
+
+def science_of_file(path: Path) -> dict | None:
+    """The science stored in a table file's metadata (None: written before it was stored)."""
+    meta = pq.read_schema(path).metadata or {}
+    raw = meta.get(b"science")
+    return None if raw is None else json.loads(raw)
 
 
 def partition_dir(root: Path, table: str, experiment: str, seed: int) -> Path:
@@ -158,6 +177,46 @@ def _read_all(root: Path, table: str) -> pa.Table:
             .append_column("experiment", pa.array([], pa.string()))
             .append_column("seed", pa.array([], pa.int32()))
         )
-    return ds.dataset(
-        path, format="parquet", partitioning=PARTITIONING, exclude_invalid_files=False
-    ).to_table()
+    # the full schema, read-side: a file written before a column existed (spec_digest) gives
+    # nulls there, and no first file decides which columns the others keep
+    schema = read_schema(table)
+    try:
+        return ds.dataset(
+            path, format="parquet", partitioning=PARTITIONING, exclude_invalid_files=False, schema=schema
+        ).to_table()
+    except (OSError, pa.ArrowException):  # some file is unreadable: read the others, name it
+        pass
+    parts = []
+    for f in _table_files(path):
+        try:
+            parts.append(
+                ds.dataset(
+                    [str(f)],
+                    format="parquet",
+                    partitioning=PARTITIONING,
+                    partition_base_dir=str(path),
+                    schema=schema,
+                ).to_table()
+            )
+        except (OSError, pa.ArrowException) as e:
+            why = " ".join(str(e).split())[:200]
+            log.warning("skipping %s: not a readable %s table file (%s)", f, table, why)
+    return pa.concat_tables(parts) if parts else schema.empty_table()
+
+
+def _table_files(path: Path) -> list[Path]:
+    """The files a dataset of ``path`` takes: all of them but names starting with '.' or '_'
+    (``.tmp-*``, ``.stale-*``), as pyarrow's discovery skips them."""
+    return sorted(
+        f
+        for f in path.rglob("*")
+        if f.is_file() and not any(part.startswith((".", "_")) for part in f.relative_to(path).parts)
+    )
+
+
+def read_schema(table: str) -> pa.Schema:
+    """What a reader gets: every column nullable (older files lack newer ones), plus the
+    partition columns."""
+    schema = EPISODES_SCHEMA if table == "episodes" else SUMMARY_SCHEMA
+    fields = [f.with_nullable(True) for f in schema]
+    return pa.schema([*fields, pa.field("experiment", pa.string()), pa.field("seed", pa.int32())])

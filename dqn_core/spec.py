@@ -7,12 +7,35 @@ Every field is described with its unit; defaults are the paper's (``shared/PAPER
 
 from __future__ import annotations
 
+import hashlib
 import json
+import unicodedata
 from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 SEED_MAX = 2**31 - 1  # the Parquet seed column is int32
+# The sections that decide what is learned: runs that differ here are different science, and
+# their results are never pooled (the seed, the name, resources and fault drills are not here).
+SCIENCE_SECTIONS = ("env", "agent", "replay", "schedule", "checkpoint")
+SHOWN_MAX_CHARS = 80  # of a rejected value, in an error message
+# Control characters (C0, DEL, C1 such as U+0085) and the line and paragraph separators
+# U+2028/U+2029: any of them would break a log line, an sbatch line or a table cell
+CONTROL_CATEGORIES = ("Cc", "Zl", "Zp")
+
+
+def shown(value: object, limit: int = SHOWN_MAX_CHARS) -> str:
+    """``repr(value)`` cut to ``limit`` characters: a rejected value is never echoed in full."""
+    text = repr(value)
+    return text if len(text) <= limit else f"{text[:limit]}... ({len(text)} characters)"
+
+
+def control_character(text: str) -> str | None:
+    """Where ``text`` has its first control character (``'U+0085 at character 3'``), or None."""
+    for i, ch in enumerate(text):
+        if unicodedata.category(ch) in CONTROL_CATEGORIES:
+            return f"U+{ord(ch):04X} at character {i}"
+    return None
 
 
 class Frozen(BaseModel):
@@ -33,8 +56,12 @@ class Frozen(BaseModel):
         listed = isinstance(value, list | tuple) and any(isinstance(v, bool | str) for v in value)
         if listed and "int" in str(field.annotation):
             raise ValueError("expected numbers, got a boolean or a string among them")
-        if isinstance(value, str) and any(ord(ch) < 32 or ord(ch) == 127 for ch in value):
-            raise ValueError("control characters (newlines, tabs, ...) are not allowed")
+        where = control_character(value) if isinstance(value, str) else None
+        if where is not None:
+            raise ValueError(
+                f"control characters (newlines, tabs, U+0080-U+009F, U+2028, U+2029) are not allowed: "
+                f"{where} of {shown(value)}"
+            )
         return value
 
 
@@ -175,6 +202,16 @@ class TrainingSpec(Frozen):
     replay: ReplaySpec = Field(default_factory=ReplaySpec)
     schedule: ScheduleSpec = Field(default_factory=ScheduleSpec)
     checkpoint: CheckpointSpec = Field(default_factory=CheckpointSpec)
+
+    def science(self) -> dict:
+        """The science sections as JSON data, fields at their default left out: a field added
+        to the spec since, at its default, changes no run's science (nor its digest)."""
+        return self.model_dump(mode="json", include=set(SCIENCE_SECTIONS), exclude_defaults=True)
+
+    def science_digest(self) -> str:
+        """A short stable digest of :meth:`science`: every result row carries it."""
+        text = json.dumps(self.science(), sort_keys=True, separators=(",", ":"))
+        return hashlib.sha256(text.encode()).hexdigest()[:16]
 
     def to_json(self) -> str:
         """The canonical ``spec.json`` text (sorted keys, so equal specs give equal files)."""

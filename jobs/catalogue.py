@@ -55,8 +55,17 @@ def load_experiment(name: str, seed: int | None = None, overrides: list[str] | N
     except tomllib.TOMLDecodeError as e:
         raise SpecError(f"{path}: not valid TOML: {e}") from e
     data["name"] = name
+    seen: set[str] = set()
     for item in overrides or []:
-        _apply_override(data, item)
+        key = _apply_override(data, item)
+        if key in seen:  # TOML refuses a key given twice; so do OVERRIDES (the last won silently)
+            raise SpecError(f"override {key} is given twice in OVERRIDES; give each key once")
+        seen.add(key)
+    if data["name"] != name:  # the name is the experiment's: it names the run folder and the rows
+        raise SpecError(
+            f"override name={_shown(data['name'])}: the name is the experiment's (EXP={name}); "
+            "submit that experiment with EXP, or change the science with other OVERRIDES"
+        )
     if seed is not None:
         data["seed"] = seed
     return validate(data)
@@ -69,7 +78,14 @@ def validate(data: dict[str, Any]) -> ExperimentSpec:
         raise SpecError(format_validation_error(e)) from None
 
 
-def _apply_override(data: dict[str, Any], item: str) -> None:
+def _shown(value: object, limit: int = 80) -> str:
+    """``repr(value)``, cut to ``limit`` characters: a rejected value is never echoed in full."""
+    text = repr(value)
+    return text if len(text) <= limit else f"{text[:limit]}... ({len(text)} characters)"
+
+
+def _apply_override(data: dict[str, Any], item: str) -> str:
+    """Set one ``dotted.path=value`` in ``data``; returns the dotted path."""
     key, sep, raw = item.partition("=")
     key = key.strip()
     if not sep or not key:
@@ -84,6 +100,7 @@ def _apply_override(data: dict[str, Any], item: str) -> None:
             raise SpecError(f"override {key}: {'.'.join(parts[: i + 1])} is a value, not a section")
         node = child
     node[parts[-1]] = _parse_value(raw.strip())
+    return key
 
 
 def _parse_value(raw: str) -> Any:

@@ -210,6 +210,7 @@ def test_publish_gathers_a_results_root_that_re_evaluates_from_its_own_weights(r
     analyze(runs, results, "smoke-ram", None, PROTOCOL)
     done = publish(runs, results, ["smoke-ram"], out, PROTOCOL)
     assert tables.read(out, "summary").num_rows == 3 and tables.read(out, "episodes").num_rows == 18
+    assert (out / ".publication.json").is_file()  # the mark that lets a later publish replace it
     for name in ("by-lives", "by-steps", "by-hours", "literature"):
         assert (out / "compare" / f"{name}.md").exists() and (out / "compare" / f"{name}.csv").exists()
     pngs = {p.name for p in (out / "plots").glob("*.png")}
@@ -297,3 +298,91 @@ def test_matched_budgets_never_carry_a_run_past_its_newest_checkpoint():
         (200_000, "long"): 2.0, (200_000, "short"): 20.0,
         (300_000, "long"): 3.0,
     }  # fmt: skip
+
+
+def test_seeds_of_different_science_are_never_pooled(runs, tmp_path):
+    """Issue 21 item 3: a seed 1 resubmitted with another learning rate under the same name was
+    averaged with seed 0 as "seeds (2)". Every row carries its spec's digest; compare and publish
+    refuse to pool two digests, naming the seeds and the field that differs."""
+    import json
+    import subprocess
+    import sys
+
+    mixed = tmp_path / "runs"
+    shutil.copytree(runs / "smoke-ram" / "seed-0", mixed / "smoke-ram" / "seed-0")
+    shutil.copytree(runs / "smoke-ram" / "seed-0", mixed / "smoke-ram" / "seed-1")
+    spec_path = mixed / "smoke-ram" / "seed-1" / "spec.json"
+    spec = json.loads(spec_path.read_text())
+    spec["seed"], spec["agent"]["learning_rate"] = 1, 0.5
+    spec_path.write_text(json.dumps(spec))
+    results = tmp_path / "results"
+    analyze(mixed, results, "smoke-ram", None, PROTOCOL)
+    summary = tables.read(results, "summary")
+    digests = {r["seed"]: r["spec_digest"] for r in summary.to_pylist()}
+    assert len(set(digests.values())) == 2 and None not in digests.values()
+    episodes = tables.read(results, "episodes")
+    assert set(episodes["spec_digest"].to_pylist()) == set(digests.values())
+    protocol_args = ["--episodes", str(PROTOCOL.episodes)]
+    protocol_args += ["--max-episode-steps", str(PROTOCOL.max_episode_steps)]
+    out = subprocess.run(
+        [sys.executable, "-m", "analysis", "compare", "--exps", "smoke-ram", "--results", str(results),
+         *protocol_args],
+        capture_output=True, text=True,
+    )  # fmt: skip
+    assert out.returncode == 2, out.stdout + out.stderr
+    assert "seeds 0: " in out.stderr and "seeds 1: " in out.stderr, out.stderr
+    assert "agent.learning_rate (" in out.stderr and "0.5" in out.stderr, out.stderr
+    assert "Traceback" not in out.stderr and not (results / "compare").exists()
+    with pytest.raises(LookupError, match="not pooled"):
+        publish(mixed, results, ["smoke-ram"], tmp_path / "pub", PROTOCOL)
+    assert not (tmp_path / "pub").exists()
+    # one science again (seed 1 under seed 0's spec, into fresh results): pooled as before
+    spec["agent"]["learning_rate"] = json.loads((runs / "smoke-ram" / "seed-0" / "spec.json").read_text())[
+        "agent"
+    ]["learning_rate"]
+    spec_path.write_text(json.dumps(spec))
+    analyze(mixed, tmp_path / "same", "smoke-ram", None, PROTOCOL)
+    assert "seeds (2)" in compare(tmp_path / "same", ["smoke-ram"], "steps", PROTOCOL.protocol_id)
+
+
+@pytest.mark.unit
+@pytest.mark.parametrize("layout", ["foreign", "holds-results", "holds-runs", "a-file"])
+def test_publish_never_replaces_a_folder_it_did_not_write(tmp_path, layout):
+    """Issue 21 item 1: PUBLISHED naming an existing folder of someone else's (or one holding
+    RESULTS or RUNS) was deleted whole after "published N files". Now: exit 2, nothing touched."""
+    import subprocess
+    import sys
+
+    runs, results, out = tmp_path / "runs", tmp_path / "results", tmp_path / "pub"
+    if layout == "foreign":
+        (out / "notes").mkdir(parents=True)
+        (out / "notes" / "mine.txt").write_text("keep me")
+    elif layout == "holds-results":
+        results = out / "results"
+        (results / "summary").mkdir(parents=True)
+    elif layout == "holds-runs":
+        runs = out / "training"
+        (runs / "smoke-ram" / "seed-0").mkdir(parents=True)
+    else:
+        out.write_text("a file")
+    before = sorted((p, p.read_bytes() if p.is_file() else b"") for p in tmp_path.rglob("*"))
+    got = subprocess.run(
+        [sys.executable, "-m", "analysis", "publish", "--exps", "smoke-ram", "--runs", str(runs),
+         "--results", str(results), "--out", str(out)],
+        capture_output=True, text=True,
+    )  # fmt: skip
+    assert got.returncode == 2, got.stdout + got.stderr
+    assert got.stderr.startswith("error: PUBLISHED=") and "Traceback" not in got.stderr, got.stderr
+    assert sorted((p, p.read_bytes() if p.is_file() else b"") for p in tmp_path.rglob("*")) == before
+
+
+def test_publish_of_real_results_into_a_foreign_folder_touches_nothing(runs, tmp_path):
+    """Issue 21 item 1 with something to publish: before, the folder was replaced whole."""
+    results, out = tmp_path / "results", tmp_path / "mine"
+    analyze(runs, results, "smoke-ram", None, PROTOCOL)
+    (out / "runs-of-a-colleague").mkdir(parents=True)
+    (out / "runs-of-a-colleague" / "notes.txt").write_text("keep me")
+    with pytest.raises(LookupError, match="did not write"):
+        publish(runs, results, ["smoke-ram"], out, PROTOCOL)
+    assert [p.name for p in out.rglob("*")] == ["runs-of-a-colleague", "notes.txt"]
+    assert not list(tmp_path.glob(".tmp-*")) and not list(tmp_path.glob(".old-*"))

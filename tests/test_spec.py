@@ -123,6 +123,9 @@ def _submit(tmp_path: Path, *args: str) -> subprocess.CompletedProcess:
         ["--exp", "smoke-ram", "--overrides", "agent.mlp_hidden_sizes=[true,2]"],
         ["--exp", "smoke-ram", "--overrides", "env.noop_max=100000000000"],
         ["--exp", "smoke-ram", "--seeds", "0-99999999999"],
+        # issue 21 item 2: the name is the experiment's; item 20: a key once
+        ["--exp", "smoke-ram", "--overrides", "name=smoke-image"],
+        ["--exp", "smoke-ram", "--overrides", "replay.batch_size=32 replay.batch_size=64"],
     ],
 )
 def test_cli_bad_input_one_message_nonzero_nothing_written(tmp_path, args):
@@ -287,3 +290,16 @@ def test_each_option_experiment_differs_from_the_paper_agent_only_where_it_says(
     base = _flat(load_experiment(paper_agent).model_dump())
     mine = _flat(load_experiment(name).model_dump())
     assert {k for k in base if base[k] != mine[k]} == differs | {"name"}
+
+
+@pytest.mark.unit
+def test_the_name_is_the_experiments_and_a_key_comes_once():
+    """Issue 21 items 2 and 20: OVERRIDES="name=smoke-image" with EXP=smoke-ram trained the RAM
+    agent into RUNS/smoke-image/; a key given twice let the last one win silently."""
+    with pytest.raises(SpecError, match=r"name='smoke-image': the name is the experiment's \(EXP=smoke"):
+        load_experiment("smoke-ram", overrides=["name=smoke-image"])
+    assert load_experiment("smoke-ram", overrides=["name=smoke-ram"]).name == "smoke-ram"
+    with pytest.raises(SpecError, match=r"override replay\.batch_size is given twice"):
+        load_experiment("smoke-ram", overrides=["replay.batch_size=32", " replay.batch_size=64"])
+    with pytest.raises(SpecError, match=r"\.\.\. \(100002 characters\)"):
+        load_experiment("smoke-ram", overrides=["name=" + "x" * 100_000])
