@@ -23,10 +23,13 @@ BY ?= lives
 MAX_EPISODE_STEPS ?=
 PUBLISHED ?= results/published
 PYTEST_ARGS ?=
+SWEEP ?=
+MAX_RUNNING ?=
+EVAL_FOLLOW ?=
 
 # User values reach the commands as environment variables ("$$VAR"), never pasted into the
 # shell line: a quote, $ or ; in OVERRIDES is text for the spec parser, not shell syntax.
-export EXP SEED SEEDS OVERRIDES CLUSTER RUNS RESULTS EPISODES EXPS BY MAX_EPISODE_STEPS PUBLISHED
+export EXP SEED SEEDS OVERRIDES CLUSTER RUNS RESULTS EPISODES EXPS BY MAX_EPISODE_STEPS PUBLISHED SWEEP MAX_RUNNING EVAL_FOLLOW
 WAIT_FLAG := $(if $(filter 1 yes true,$(WAIT)),--wait)
 RUN_ARGS := --runs "$$RUNS" $(if $(EXP),--exp "$$EXP") $(if $(SEED),--seed "$$SEED")
 
@@ -48,7 +51,9 @@ venv: $(VENV)/.installed
 
 submit: venv
 	@$(PY) -m jobs submit --exp "$$EXP" --runs "$$RUNS" --cluster "$$CLUSTER" $(WAIT_FLAG) \
-		$(if $(SEED),--seed "$$SEED") $(if $(SEEDS),--seeds "$$SEEDS") --overrides "$$OVERRIDES"
+		$(if $(SEED),--seed "$$SEED") $(if $(SEEDS),--seeds "$$SEEDS") --overrides "$$OVERRIDES" \
+		--sweep "$$SWEEP" --results "$$RESULTS" $(if $(MAX_RUNNING),--max-running "$$MAX_RUNNING") \
+		$(if $(EVAL_FOLLOW),--follow "$$EVAL_FOLLOW")
 
 status: venv
 	@$(PY) -m jobs status --runs "$$RUNS"

@@ -184,6 +184,26 @@ def _bad_runs(bad: list[str]) -> int:
     return EXIT_FAILED if bad else 0
 
 
+def cmd_follow(args: argparse.Namespace) -> int:
+    """One run's pending checkpoints, as training commits them (started by the job layer)."""
+    from analysis.follow import follow
+
+    protocol = _protocol(args)
+    seed = _seed(args)
+    args.exp = _exp(args)
+    if seed is None:
+        raise UsageError("SEED is required: the evaluation that follows training is of one run")
+    report = follow(Path(args.runs), Path(args.results), args.exp, seed, protocol)
+    if report is None:
+        print(f"{args.exp} seed {seed}: another evaluation follows this run; nothing to do here")
+        return 0
+    print(
+        f"{args.exp} seed {seed}: evaluated {report.evaluated} checkpoints ({report.episodes} episodes), "
+        f"{report.skipped_bad} failed verification; tables under {args.results}"
+    )
+    return 0
+
+
 def cmd_compare(args: argparse.Namespace) -> int:
     from analysis import plots, tables
     from analysis.compare import BUDGETS, compare
@@ -276,7 +296,7 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     parser = argparse.ArgumentParser(prog="python -m analysis", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
-    for name, fn in (("evaluate", cmd_evaluate), ("videos", cmd_videos)):
+    for name, fn in (("evaluate", cmd_evaluate), ("videos", cmd_videos), ("follow", cmd_follow)):
         p = sub.add_parser(name)
         p.add_argument("--exp", default="")
         p.add_argument("--seed", default=None)

@@ -88,7 +88,8 @@ def summary_table(keys: dict[str, object], episodes: pa.Table, protocol: Protoco
     )  # type: ignore[call-overload]
     row = {**keys, **stats}
     return pa.table(
-        {k: [v] for k, v in row.items()}, schema=tables.with_metadata(tables.SUMMARY_SCHEMA, protocol, science)
+        {k: [v] for k, v in row.items()},
+        schema=tables.with_metadata(tables.SUMMARY_SCHEMA, protocol, science),
     )
 
 

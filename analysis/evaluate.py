@@ -8,8 +8,13 @@ one core, its own batch of games): the emulator, not the network, is most of the
 
 from __future__ import annotations
 
+import ctypes
 import multiprocessing as mp
+import os
 import queue
+import signal
+import threading
+import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
@@ -115,12 +120,36 @@ def evaluate(
 
 
 _progress: Any = None  # the worker's end of the parent's episode queue
+PR_SET_PDEATHSIG = 1  # linux/prctl.h
 
 
-def _worker_init(progress: Any) -> None:
+def _worker_init(progress: Any, parent_pid: int) -> None:
     global _progress
     _progress = progress
+    _end_with_parent(parent_pid)
     torch.set_num_threads(1)  # one core per worker; the workers fill the machine together
+
+
+def _end_with_parent(parent_pid: int) -> None:
+    """A worker ends when the analysis that spawned it does, even by ``kill -9`` (else it
+    lives on, ~250 MB, blocked on a queue nobody reads): the kernel sends it SIGKILL when its
+    parent dies (PR_SET_PDEATHSIG; Linux), and a thread watches the parent where prctl is not
+    there. The parent may have died before prctl: then it ends now."""
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        armed = libc.prctl(PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0) == 0
+    except (OSError, AttributeError):
+        armed = False
+    if os.getppid() != parent_pid:
+        os._exit(1)
+    if not armed:
+        threading.Thread(target=_watch_parent, args=(parent_pid,), daemon=True).start()
+
+
+def _watch_parent(parent_pid: int) -> None:
+    while os.getppid() == parent_pid:
+        time.sleep(1.0)
+    os._exit(1)
 
 
 def _worker_evaluate(
@@ -150,7 +179,9 @@ def _evaluate_in_workers(
     shares = [ids[w::workers] for w in range(workers)]
     per_worker = max(1, games // workers)
     done: list[Episode] = []
-    with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_worker_init, initargs=(progress,)) as pool:
+    with ProcessPoolExecutor(
+        workers, mp_context=ctx, initializer=_worker_init, initargs=(progress, os.getpid())
+    ) as pool:
         futures = [pool.submit(_worker_evaluate, spec, model_state, protocol, s, per_worker) for s in shares]
         while len(done) < len(ids):
             try:

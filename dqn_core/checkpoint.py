@@ -220,8 +220,14 @@ def read_manifest(folder: Path) -> dict[str, Any]:
     return manifest
 
 
+# Files hashed even by a shallow verify: small, and read (submit's refusals, the resume's
+# choice) before the fallback to an older checkpoint could decide on them.
+ALWAYS_HASHED = frozenset({"state.json"})
+
+
 def verify(folder: Path, deep: bool = True) -> Checkpoint:
-    """Check every file the manifest lists (size, and sha256 when ``deep``)."""
+    """Check every file the manifest lists (size, and sha256 when ``deep``; ``state.json``'s
+    sha256 always)."""
     manifest = read_manifest(folder)
     for rel, meta in manifest["files"].items():
         path = folder / rel
@@ -229,25 +235,33 @@ def verify(folder: Path, deep: bool = True) -> Checkpoint:
             size = path.stat().st_size
             if size != meta["bytes"]:
                 raise CheckpointError(f"{folder}: {rel} has {size} bytes, manifest says {meta['bytes']}")
-            if deep and _sha256(path) != meta["sha256"]:
+            if (deep or rel in ALWAYS_HASHED) and _sha256(path) != meta["sha256"]:
                 raise CheckpointError(f"{folder}: {rel} fails its sha256 check")
         except (FileNotFoundError, IsADirectoryError, NotADirectoryError):
             raise CheckpointError(f"{folder}: {rel} is missing") from None
     return Checkpoint(folder, int(manifest["step"]), bool(manifest["has_replay"]), manifest)
 
 
+def step_of_name(folder: Path) -> int | None:
+    """The step a checkpoint folder's name says (``step-`` and 10 digits), else None."""
+    digits = folder.name.removeprefix(CHECKPOINT_PREFIX)
+    named = folder.name.startswith(CHECKPOINT_PREFIX) and len(digits) == 10
+    return int(digits) if named and digits.isascii() and digits.isdigit() else None
+
+
 def committed_dirs(checkpoints_dir: Path) -> list[Path]:
-    """``step-*`` folders, newest first (committed or not; verify before use)."""
+    """``step-<10 digits>`` folders, newest first (committed or not; verify before use). Any
+    other folder (``step-old``, a ``step-...bak`` copy) is no checkpoint and never read."""
     if not checkpoints_dir.is_dir():
         return []
-    dirs = [p for p in checkpoints_dir.iterdir() if p.is_dir() and p.name.startswith(CHECKPOINT_PREFIX)]
+    dirs = [p for p in checkpoints_dir.iterdir() if p.is_dir() and step_of_name(p) is not None]
     return sorted(dirs, key=lambda p: p.name, reverse=True)
 
 
 def latest_verified(checkpoints_dir: Path, need_replay: bool, deep: bool = True) -> Checkpoint | None:
     """The newest checkpoint that verifies (and holds a replay when ``need_replay``); each one
-    skipped on the way is reported, never silently used. ``deep=False`` checks sizes only: for
-    status and "is it finished", where hashing a 7 GB replay would be wasted."""
+    skipped on the way is reported, never silently used. ``deep=False`` checks sizes (and
+    ``state.json``'s hash) only: for status and submit, where hashing a 7 GB replay would be wasted."""
     for folder in committed_dirs(checkpoints_dir):
         try:
             ckpt = verify(folder, deep=deep)
@@ -281,7 +295,23 @@ def load_array(ckpt: Checkpoint, rel: str, out: np.ndarray | None = None) -> np.
 
 
 def load_state(ckpt: Checkpoint) -> dict[str, Any]:
-    return json.loads((ckpt.path / "state.json").read_text())
+    """``state.json``, checked against the manifest's sha256 first: a corrupt one is a
+    :class:`CheckpointError` (a checkpoint to skip), never a JSON or Unicode error."""
+    path = ckpt.path / "state.json"
+    try:
+        raw = path.read_bytes()
+    except FileNotFoundError:
+        raise CheckpointError(f"{ckpt.path}: state.json is missing") from None
+    meta = ckpt.manifest.get("files", {}).get("state.json")
+    if meta is not None and hashlib.sha256(raw).hexdigest() != meta["sha256"]:
+        raise CheckpointError(f"{ckpt.path}: state.json fails its sha256 check")
+    try:
+        state = json.loads(raw)
+    except (ValueError, UnicodeDecodeError) as e:
+        raise CheckpointError(f"{ckpt.path}: state.json is unreadable ({e})") from None
+    if not isinstance(state, dict):
+        raise CheckpointError(f"{ckpt.path}: state.json does not hold a JSON object")
+    return state
 
 
 def prune_replays(checkpoints_dir: Path, keep_last: int) -> None:

@@ -111,6 +111,22 @@ class RunFolder:
     def lock_path(self) -> Path:
         return self.root / ".lock"
 
+    @property
+    def variant_path(self) -> Path:
+        """A sweep's variant: its experiment, its cell's overrides, its sweep (job layer)."""
+        return self.root / "variant.json"
+
+    @property
+    def evaluation_path(self) -> Path:
+        """Where the evaluation that follows training writes (RESULTS) and whether it is on
+        (job layer; a resubmit keeps the RESULTS recorded here)."""
+        return self.root / "evaluation.json"
+
+    @property
+    def evaluation_lock_path(self) -> Path:
+        """Held by the one evaluation that follows this run at a time."""
+        return self.root / ".evaluation.lock"
+
     @contextmanager
     def exclusive(self, wait_s: float = 0.0) -> Iterator[None]:
         """Hold the run folder's exclusive lock (``flock``; the kernel drops it when the holder

@@ -169,13 +169,16 @@ def train(
     should_stop: Callable[[int], bool] = lambda step: False,
     progress_bar: bool | None = None,
     threads: int | None = None,
+    on_checkpoint: Callable[[int], None] = lambda step: None,
 ) -> TrainOutcome:
     """Train ``spec`` in ``run`` until ``schedule.total_steps`` or until ``should_stop(step)``
     turns true after a step (then a full checkpoint is written first). Resumes from the newest
     verified checkpoint that holds a replay. Holds the run folder's lock throughout (raises
-    :class:`RunBusy` if another attempt has it). ``threads``: the CPU cores the job was given."""
+    :class:`RunBusy` if another attempt has it). ``threads``: the CPU cores the job was given.
+    ``on_checkpoint(step)``: called once each checkpoint is committed (the job layer starts the
+    evaluation that follows training there; it must not raise)."""
     with run.exclusive():
-        return _train(spec, run, should_stop, progress_bar, threads)
+        return _train(spec, run, should_stop, progress_bar, threads, on_checkpoint)
 
 
 def _train(
@@ -184,6 +187,7 @@ def _train(
     should_stop: Callable[[int], bool],
     progress_bar: bool | None,
     threads: int | None,
+    on_checkpoint: Callable[[int], None],
 ) -> TrainOutcome:
     configure_torch(spec, threads)
     device = pick_device(spec.agent.device)
@@ -243,6 +247,7 @@ def _train(
                 c.train_wall_s = report.wall_s()
                 metrics.flush()
                 save(run, c, obs, pieces, ck.keep_replay_last)
+                on_checkpoint(c.step)
                 if stop and c.step < sch.total_steps:
                     outcome = "stopped"
                     log.info("stop requested: checkpoint written at step %d", c.step)

@@ -12,6 +12,7 @@ import os
 import shlex
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 from jobs.catalogue import SpecError, load_experiment, parse_overrides
@@ -22,56 +23,102 @@ CANCEL_WAIT_S = 120.0  # for a local attempt to write its checkpoint after SIGTE
 
 
 def parse_seeds(text: str) -> list[int]:
-    """``"0-4"`` -> [0..4]; ``"1,3,7"`` -> [1, 3, 7]; ranges and lists may mix."""
-    seeds: list[int] = []
-    try:
-        for part in text.replace(" ", ",").split(","):
-            if not part:
-                continue
-            lo, sep, hi = part.partition("-")
-            if sep and not 0 <= int(hi) - int(lo) < MAX_SEEDS:
-                raise SpecError(f"SEEDS={text!r}: a range of 1 to {MAX_SEEDS} seeds, low-high")
-            seeds.extend(range(int(lo), int(hi) + 1) if sep else [int(lo)])
-    except ValueError:
-        raise SpecError(f"SEEDS={text!r}: expected a range like 0-4 or a list like 0,2,5") from None
+    """``"0-4"`` -> [0..4]; ``"1,3,7"`` -> [1, 3, 7]; ranges and lists may mix. Each seed as
+    :func:`parse_seed` reads one."""
     from jobs.spec import SEED_MAX
 
-    if len(seeds) > MAX_SEEDS:
-        raise SpecError(f"SEEDS={text!r}: {len(seeds)} seeds, more than one job array's {MAX_SEEDS}")
-    if not seeds or any(not 0 <= s <= SEED_MAX for s in seeds) or len(set(seeds)) != len(seeds):
-        raise SpecError(f"SEEDS={text!r}: expected distinct non-negative seeds, e.g. 0-4 or 0,2,5")
+    shown = _shown(text)
+    seeds: list[int] = []
+    for part in text.replace(" ", ",").split(","):
+        if not part:
+            continue
+        lo, sep, hi = part.partition("-")
+        low, high = _seed_number(lo), _seed_number(hi) if sep else _seed_number(lo)
+        if low is None or high is None:
+            raise SpecError(
+                f"SEEDS={shown}: expected a range like 0-4 or a list like 0,2,5 of seeds from 0 to "
+                f"{SEED_MAX} (plain digits: no sign, '_' or other scripts' digits)"
+            )
+        if not 0 <= high - low < MAX_SEEDS:
+            raise SpecError(f"SEEDS={shown}: a range of 1 to {MAX_SEEDS} seeds, low-high")
+        seeds.extend(range(low, high + 1))
+        if len(seeds) > MAX_SEEDS:
+            raise SpecError(f"SEEDS={shown}: more seeds than one job array's {MAX_SEEDS}")
+    if not seeds or len(set(seeds)) != len(seeds):
+        raise SpecError(f"SEEDS={shown}: expected distinct seeds, e.g. 0-4 or 0,2,5")
     return seeds
 
 
 def parse_seed(text: str) -> int:
-    """``SEED``: plain ASCII digits, below 2^31 (``"²".isdigit()`` is true in Python)."""
+    """``SEED``: plain ASCII digits, below 2^31 (``"²".isdigit()`` is true in Python, and
+    ``int()`` takes ``+3``, ``0_0`` and other scripts' digits): the one reading of a seed, for
+    ``SEED``, each seed of ``SEEDS`` and the analysis' ``SEED``."""
     from jobs.spec import SEED_MAX
 
-    if not (text.isascii() and text.isdigit()) or int(text) > SEED_MAX:
-        raise SpecError(f"SEED={text!r}: expected an integer from 0 to {SEED_MAX}")
-    return int(text)
+    seed = _seed_number(text)
+    if seed is None:
+        raise SpecError(
+            f"SEED={_shown(text)}: expected an integer from 0 to {SEED_MAX} "
+            "(plain digits: no sign, '_' or other scripts' digits)"
+        )
+    return seed
 
 
-def runs_root_of(text: str, writable: bool = False) -> Path:
-    """``RUNS``: a folder, or (``writable``, for submit) a path where one can be made; nothing
-    is created here."""
+def _seed_number(text: str) -> int | None:
+    from jobs.spec import SEED_MAX
+
+    if not (text.isascii() and text.isdigit()) or len(text) > len(str(SEED_MAX)) + 8:
+        return None
+    seed = int(text)
+    return seed if seed <= SEED_MAX else None
+
+
+def _shown(text: str) -> str:
+    from dqn_core.spec import shown
+
+    return shown(text)
+
+
+def runs_root_of(text: str, writable: bool = False, name: str = "RUNS", example: str = "runs") -> Path:
+    """``RUNS`` (or another folder variable, ``name``): a folder, or (``writable``, for submit) a
+    path where one can be made. Whether it can is tried: the folder (and a probe in it) is
+    created and what was created removed, so nothing is left behind (``os.access`` says yes to
+    root on /proc, and a dangling symlink is no folder to make)."""
     if not text.strip():
-        raise SpecError("RUNS is empty: name the run root, e.g. RUNS=runs")
+        raise SpecError(f"{name} is empty: name the folder, e.g. {name}={example}")
     root = Path(text)
     if root.exists() and not root.is_dir():
-        raise SpecError(f"RUNS={text!r} is a file, not a folder")
+        raise SpecError(f"{name}={_shown(text)} is a file, not a folder")
+    if root.is_symlink() and not root.exists():
+        target = _shown(os.readlink(root))
+        raise SpecError(f"{name}={_shown(text)} is a symlink to {target}, which does not exist")
+    created: list[Path] = []  # what the probe below makes, outermost first
+    missing = root
+    while not missing.exists() and not missing.is_symlink() and missing != missing.parent:
+        created.insert(0, missing)
+        missing = missing.parent
+    if missing.exists() and not missing.is_dir():
+        raise SpecError(f"{name}={_shown(text)}: {_shown(str(missing))} is a file, not a folder")
     if not writable:
         return root
-    parent = root
-    while not parent.exists():
-        parent = parent.parent
-    if not parent.is_dir() or not os.access(parent, os.W_OK | os.X_OK):
-        raise SpecError(f"RUNS={text!r}: {parent} is not a folder this user can write in")
+    try:
+        root.mkdir(parents=True, exist_ok=True)
+        created.append(Path(tempfile.mkdtemp(prefix=".runs-probe-", dir=root)))
+    except OSError as e:
+        raise SpecError(
+            f"{name}={_shown(text)}: no folder can be made or written there "
+            f"({e.strerror or e}{f': {e.filename}' if e.filename else ''})"
+        ) from None
+    finally:
+        for path in reversed(created):
+            with contextlib.suppress(OSError):
+                path.rmdir()
     return root
 
 
 def cmd_submit(args: argparse.Namespace) -> int:
     from jobs import submit as sub
+    from jobs import sweep as sw
 
     cluster = sub.resolve_cluster(args.cluster)
     overrides = parse_overrides(args.overrides)
@@ -82,33 +129,129 @@ def cmd_submit(args: argparse.Namespace) -> int:
         seeds = [None]  # the spec's own seed
     else:
         seeds = [parse_seed(str(args.seed))]
+    max_running = parse_max_running(args.max_running)
     runs_root = runs_root_of(args.runs, writable=True)
-    specs = [load_experiment(args.exp, seed, overrides) for seed in seeds]
-    for spec in specs:
-        sub.check_cluster_fit(spec, cluster, runs_root)
-    pending, pending_runs = [], []
+    results_root = runs_root_of(args.results, writable=True, name="RESULTS", example="results")
+    sweep = sw.expand(args.exp, args.sweep, overrides) if args.sweep else None
+    if sweep is not None:
+        specs = sw.specs(sweep, overrides, seeds)
+        if max_running is None and cluster == "local":  # what this machine's cores allow
+            max_running = sub.local_slots(specs[0])
+    else:
+        specs = [load_experiment(args.exp, seed, overrides) for seed in seeds]
+    sub.check_cluster_fits(specs, cluster, runs_root)
+    pending, pending_runs, finished_n = [], [], 0
     for spec in specs:
         run, finished = sub.check_run_folder(spec, runs_root)
+        budget = spec.resources.budget_steps
+        at_budget = not finished and budget is not None and sub.newest_step(run) >= budget
+        if finished or at_budget:  # nothing to train; what is not evaluated yet is started
+            from jobs import follow as fl
+
+            if fl.record_of(run) and fl.waiting(run, fl.record_of(run)["results"]):  # type: ignore[index]
+                fl.start(spec, run, str(runs_root), cluster)
+        if at_budget:
+            finished_n += 1
+            print(
+                f"{spec.name} seed {spec.seed}: at its budget of {budget} steps ({run.root}); "
+                "raise resources.budget_steps to train on"
+            )
+            continue
         if finished:
-            print(f"{spec.name} seed {spec.seed}: already finished ({run.root}); nothing to do")
+            finished_n += 1
+            if sweep is None or len(specs) <= 20:
+                print(f"{spec.name} seed {spec.seed}: already finished ({run.root}); nothing to do")
         else:
             pending.append(spec)
             pending_runs.append(run)
+    if sweep is not None:  # a resubmitted sweep: what still trains is left as it is
+        live = _live_runs(pending, runs_root)
+        for spec in [p for p in pending if (p.name, p.seed) in live]:
+            print(f"{spec.name} seed {spec.seed}: already {live[(spec.name, spec.seed)]}; left as it is")
+        keep = [i for i, p in enumerate(pending) if (p.name, p.seed) not in live]
+        pending, pending_runs = [pending[i] for i in keep], [pending_runs[i] for i in keep]
     if not pending:
+        if sweep is not None:
+            print(f"sweep {sweep.name}: nothing to submit ({finished_n} finished)")
         return 0
     _refuse_if_running(pending, runs_root)
-    submitted = sub.submit(pending, pending_runs, runs_root, cluster)
-    for s in submitted:
-        print(f"submitted {s.spec.name} seed {s.spec.seed} as {cluster} job {s.job.job_id}")
-        print(f"  run folder: {s.run.root}")
-        runs_arg = "" if str(runs_root) == "runs" else f" RUNS={shlex.quote(str(runs_root))}"
+    follow = parse_follow(args.follow, pending[0])
+    records = None
+    if sweep is not None:
+        by_name = {c.name: c for c in sweep.cells}
+        records = [sweep.record(by_name[s.name], overrides) for s in pending]
+    submitted = sub.submit(
+        pending,
+        pending_runs,
+        runs_root,
+        cluster,
+        max_running=max_running,
+        array_name=None if sweep is None else sweep.name,
+        records=records,
+        results_root=results_root,
+        follow=follow,
+    )
+    runs_arg = "" if str(runs_root) == "runs" else f" RUNS={shlex.quote(str(runs_root))}"
+    if sweep is not None:
+        cells = len({s.spec.name for s in submitted})
+        ids = sorted({str(s.job.job_id).split("_")[0] for s in submitted})
         print(
-            f"  follow:     make logs EXP={s.spec.name} SEED={s.spec.seed}{runs_arg}   "
-            f"(tail -f {s.job.paths.stdout})"
+            f"submitted sweep {sweep.name}: {len(submitted)} runs ({cells} of {len(sweep.cells)} cells x "
+            f"{len(seeds)} seeds; {finished_n} already finished) as {cluster} job "
+            f"{ids[0] if len(ids) == 1 else ', '.join(ids)}"
+            + (f", at most {max_running} at once" if max_running else "")
         )
+        print(f"  run folders: {runs_root}/<variant>/seed-<n>/  ({', '.join(c.name for c in sweep.cells[:4])}"
+              f"{', ...' if len(sweep.cells) > 4 else ''})")
+        print(f"  status:      make status SWEEP={sweep.name}{runs_arg}")
+    else:
+        for s in submitted:
+            print(f"submitted {s.spec.name} seed {s.spec.seed} as {cluster} job {s.job.job_id}")
+            print(f"  run folder: {s.run.root}")
+            print(
+                f"  follow:     make logs EXP={s.spec.name} SEED={s.spec.seed}{runs_arg}   "
+                f"(tail -f {s.job.paths.stdout})"
+            )
+    if follow:
+        print(f"  evaluation: each checkpoint, as it is written, into {results_root} (EVAL_FOLLOW=0: off)")
     if cluster == "debug" or args.wait:
         return _wait(submitted)
     return 0
+
+
+def parse_max_running(text: str | None) -> int | None:
+    """``MAX_RUNNING``: how many runs of one submission train at once (an array's ``%N``)."""
+    if text in (None, ""):
+        return None
+    raw = str(text)
+    if not (raw.isascii() and raw.isdigit()) or not 1 <= int(raw[:7]) <= 100_000:
+        raise SpecError(f"MAX_RUNNING={_shown(raw)}: expected a whole number from 1 to 100000")
+    return int(raw)
+
+
+def parse_follow(text: str | None, spec) -> bool:
+    """``EVAL_FOLLOW``: 1/0 (default: the spec's ``evaluation.follow``)."""
+    if text in (None, ""):
+        return bool(spec.evaluation.follow)
+    if str(text).lower() in ("1", "yes", "true", "on"):
+        return True
+    if str(text).lower() in ("0", "no", "false", "off"):
+        return False
+    raise SpecError(f"EVAL_FOLLOW={_shown(str(text))}: expected 1 or 0")
+
+
+def _live_runs(specs: list, runs_root: Path) -> dict[tuple[str, int], str]:
+    """(name, seed) -> 'running as job N' for the runs of ``specs`` that a job still holds."""
+    from dqn_core.run_folder import RunFolder
+    from jobs.status import job_info, live_state
+
+    out = {}
+    for spec in specs:
+        info = job_info(RunFolder.of(runs_root, spec.name, spec.seed))
+        state = live_state(info)
+        if state is not None and info is not None:
+            out[(spec.name, spec.seed)] = f"{state.lower()} as job {info['job_id']}"
+    return out
 
 
 def _refuse_if_running(specs: list, runs_root: Path) -> None:
@@ -144,9 +287,9 @@ def _wait(submitted: list) -> int:
             if s.job.__class__.__name__ == "SlurmJob" and not _slurm_result_comes(s):
                 status = 1
                 continue
-            result = s.job.result()
+            result = _debug_result(s.job) if s.job.__class__.__name__ == "DebugJob" else s.job.result()
             print(f"{s.spec.name} seed {s.spec.seed}: {result}")
-            if result not in ("finished", "already_finished"):
+            if result not in ("finished", "already_finished", "budget"):
                 why = {
                     "stopped": "pre-empted or terminated; a checkpoint was written (make status)",
                     "busy": "another attempt holds the run folder",
@@ -154,14 +297,75 @@ def _wait(submitted: list) -> int:
                 print(f"{s.spec.name} seed {s.spec.seed}: not finished: {result} ({why})", file=sys.stderr)
                 status = 1
         except Exception as e:  # the job's own error, already in its log
+            killed = _killed_attempt(s) if s.job.__class__.__name__ == "LocalJob" else None
             lines = [ln.strip() for ln in str(e).splitlines() if ln.strip()]
-            cause = next(
+            cause = killed or next(
                 (ln for ln in reversed(lines) if "RunFailed:" in ln), lines[-1] if lines else repr(e)
             )
             print(f"{s.spec.name} seed {s.spec.seed}: job failed: {cause}", file=sys.stderr)
             print(f"  log: {s.job.paths.stderr}", file=sys.stderr)
             status = 1
     return status
+
+
+def _debug_result(job):
+    """Run a CLUSTER=debug job here, as submitit's DebugJob.results() does (the job's
+    environment, its log files) but without its ``pdb.post_mortem()`` on a crash, which waits
+    at a ``(Pdb)`` prompt and blocks a terminal or a script: the crash is reported as a local
+    job's is."""
+    import logging
+
+    saved = dict(os.environ)
+    os.environ.clear()
+    os.environ.update(job.environ)
+    job.paths.stdout.parent.mkdir(parents=True, exist_ok=True)
+    handlers = [logging.FileHandler(job.paths.stdout), logging.FileHandler(job.paths.stderr)]
+    handlers[1].setLevel(logging.WARNING)
+    root = logging.getLogger()
+    for h in handlers:
+        root.addHandler(h)
+    try:
+        return job.submission().result()
+    finally:
+        os.environ.clear()
+        os.environ.update(saved)
+        for h in handlers:
+            root.removeHandler(h)
+            h.close()
+
+
+def _killed_attempt(s) -> str | None:
+    """How a local job's last attempt ended when it started and never recorded its end: killed,
+    by the signal its watcher wrote into the log (jobs.job), e.g. "attempt 1 (pid 42) was
+    killed by SIGKILL"; None when the ledger shows no such attempt."""
+    import time
+
+    from jobs import ledger
+    from jobs.job import KILLED_LINE
+
+    records = ledger.read(s.run.ledger)
+    starts = [r for r in records if r.get("event") == "start" and r.get("job_id") == str(s.job.job_id)]
+    if not starts:
+        return None
+    last = starts[-1]
+    if any(r.get("event") == "end" and r.get("attempt") == last.get("attempt") for r in records):
+        return None
+    pid, how = last.get("pid"), "killed by a signal it could not catch (kill -9, the OOM killer)"
+    deadline = time.monotonic() + 5  # the watcher writes within milliseconds of the death
+    while time.monotonic() < deadline:
+        try:
+            text = Path(s.job.paths.stderr).read_text(errors="replace")
+        except OSError:
+            text = ""
+        found = [m.group(2) for m in KILLED_LINE.finditer(text) if m.group(1) == str(pid)]
+        if found:
+            how = f"killed by {found[-1]}"
+            break
+        time.sleep(0.2)
+    return (
+        f"attempt {last.get('attempt')} (pid {pid}) was {how}; its newest checkpoint is kept: "
+        "submit again to resume (make status)"
+    )
 
 
 # A job squeue no longer lists is gone once its result file has had GONE_GRACE_S to appear,
@@ -246,7 +450,12 @@ def cmd_logs(args: argparse.Namespace) -> int:
     info = job_info(runs[0])
     if not info:
         raise SpecError(f"{runs[0].root} was never submitted")
-    path = info["logs"]
+    path = info.get("logs")
+    if not isinstance(path, str) or not path:
+        raise SpecError(
+            f"{runs[0].job_path} has no 'logs' entry (the path of the job's log, written by make "
+            f"submit); the job's logs are under {runs[0].logs}/{info['job_id']}/"
+        )
     if args.no_follow:
         print(Path(path).read_text() if Path(path).exists() else f"(no log yet at {path})")
         return 0
@@ -313,6 +522,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--cluster", default="auto")
     p.add_argument("--wait", action="store_true")
     p.add_argument("--runs", default="runs")
+    p.add_argument("--sweep", default="", help='a grid: "agent.learning_rate=1e-3,2.5e-4 replay.n_step=1,3"')
+    p.add_argument("--max-running", default=None, help="at most this many runs at once (an array's %%N)")
+    p.add_argument("--results", default="results", help="where the evaluation that follows training writes")
+    p.add_argument("--follow", default=None, help="1/0: evaluate each checkpoint as it is written")
     p.set_defaults(fn=cmd_submit)
     for name, fn, help_ in (
         ("status", cmd_status, "one line per run"),

@@ -39,8 +39,11 @@ def parse_overrides(text: str | list[str] | None) -> list[str]:
         raise SpecError(f"OVERRIDES={text!r}: {e} (quote values with spaces: a.b='x y')") from None
 
 
-def load_experiment(name: str, seed: int | None = None, overrides: list[str] | None = None) -> ExperimentSpec:
-    """The validated spec of experiment ``name`` with ``overrides`` applied, then ``seed``."""
+def load_experiment(
+    name: str, seed: int | None = None, overrides: list[str] | None = None, variant: str | None = None
+) -> ExperimentSpec:
+    """The validated spec of experiment ``name`` with ``overrides`` applied, then ``seed``;
+    named ``variant`` when a sweep made it (``jobs.sweep``), else ``name``."""
     if not isinstance(name, str) or len(name) > NAME_MAX_CHARS or not re.fullmatch(NAME_PATTERN, name):
         shown = name if isinstance(name, str) and len(name) <= 80 else f"{str(name)[:80]}..."
         raise SpecError(
@@ -68,6 +71,8 @@ def load_experiment(name: str, seed: int | None = None, overrides: list[str] | N
         )
     if seed is not None:
         data["seed"] = seed
+    if variant is not None:
+        data["name"] = variant
     return validate(data)
 
 

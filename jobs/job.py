@@ -11,6 +11,7 @@ import datetime
 import json
 import logging
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -27,7 +28,7 @@ from pydantic import BaseModel
 from dqn_core import checkpoint as ckpt_io
 from dqn_core.run_folder import RunBusy, RunFolder
 from dqn_core.trainer import train
-from jobs import ledger
+from jobs import follow, ledger
 from jobs.spec import ExperimentSpec
 
 log = logging.getLogger("jobs.job")
@@ -69,6 +70,9 @@ class TrainingJob:
         warned, terminated = threading.Event(), threading.Event()
         forward = _intercept_warning_signal(warned)
         _checkpoint_on_sigterm(warned, terminated)
+        env = submitit.JobEnvironment()
+        if env.activated() and env.cluster == "local":
+            _log_a_kill_of_this_process()
         run = RunFolder.of(self.runs_root, self.spec.name, self.spec.seed)
         try:
             # one attempt per run folder; a requeued attempt may find its predecessor still
@@ -99,15 +103,30 @@ class TrainingJob:
         log.info("attempt %d of %s seed %d (job %s) in %s", attempt, spec.name, spec.seed, job_id, run.root)
         crashes_before = ledger.summarize(ledger.read(run.ledger)).crashes
 
+        budget = spec.resources.budget_steps
+        newest = _newest_step(run)
+        if budget is not None and newest is not None and newest >= budget:
+            log.info("%s seed %d is at its budget (step %d >= %d)", spec.name, spec.seed, newest, budget)
+            ledger.end_attempt(run.ledger, attempt, "budget", newest)
+            return "budget"
+
         def should_stop(step: int) -> bool:
             fault = spec.fault
             if step == fault.crash_at_step and crashes_before < fault.crash_attempts:
                 raise InjectedFault(f"injected crash at step {step} (fault.crash_at_step)")
-            return warned.is_set()
+            return warned.is_set() or (budget is not None and step >= budget)
+
+        cluster = env.cluster if env.activated() else "debug"
+
+        def evaluate(step: int) -> None:  # a committed checkpoint: its evaluation follows
+            follow.start(spec, run, self.runs_root, cluster)
 
         try:
-            outcome = train(spec, run, should_stop=should_stop, threads=spec.resources.cpus)
+            outcome = train(
+                spec, run, should_stop=should_stop, threads=spec.resources.cpus, on_checkpoint=evaluate
+            )
         except Exception as e:
+            follow.start(spec, run, self.runs_root, cluster)  # what was committed before the crash
             step = _newest_step(run)
             error = f"{type(e).__name__}: {e}"
             ledger.end_attempt(run.ledger, attempt, "crash", step, error)
@@ -136,6 +155,13 @@ class TrainingJob:
                 f"{spec.name} seed {spec.seed} failed after {crashes} crashes since it was submitted; "
                 f"last: {error}"
             ) from e
+        if outcome.status == "already_finished":  # a resubmit: evaluate what is still waiting
+            follow.start(spec, run, self.runs_root, cluster)
+        at_budget = budget is not None and outcome.step >= budget
+        if outcome.status == "stopped" and at_budget and not warned.is_set():
+            ledger.end_attempt(run.ledger, attempt, "budget", outcome.step)
+            log.info("stopped at the budget of %d steps (resources.budget_steps)", budget)
+            return "budget"
         if outcome.status == "stopped" and terminated.is_set():
             # SLURM pre-empts (and scancel ends) with SIGTERM, then SIGKILL after GraceTime;
             # SLURM itself requeues a pre-empted job, so no requeue of ours (nor of a cancel)
@@ -158,6 +184,56 @@ class TrainingJob:
     def checkpoint(self, *args: Any, **kwargs: Any) -> submitit.helpers.DelayedSubmission:
         """State lives in the run folder, so the next attempt is just this job again."""
         return submitit.helpers.DelayedSubmission(TrainingJob(self.spec, self.runs_root))
+
+
+# A watcher of a local attempt's process: it waits for the end of a pipe the attempt holds (its
+# end of file is the attempt's end), reads the exit status of the zombie from /proc/PID/stat
+# (field 52) before the controller reaps it, and writes a death by a signal into the job's log.
+_KILL_WATCHER = r"""
+import os, signal, sys, time
+for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP, signal.SIGUSR1, signal.SIGUSR2):
+    signal.signal(s, signal.SIG_IGN)
+pid = int(sys.argv[1])
+os.read(0, 1)
+for _ in range(20000):
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            stat = f.read()
+    except OSError:
+        break
+    fields = stat[stat.rindex(")") + 2 :].split()
+    if fields[0] in ("Z", "X") and len(fields) > 49:
+        status = int(fields[49])
+        if os.WIFSIGNALED(status):
+            sig = signal.Signals(os.WTERMSIG(status)).name
+            print(f"KILLED: the attempt's process {pid} was killed by {sig}", file=sys.stderr, flush=True)
+        break
+    time.sleep(0.0005)
+"""
+KILLED_LINE = re.compile(r"KILLED: the attempt's process (\d+) was killed by (SIG[A-Z0-9]+)")
+_watched: list[int] = []  # the pipe's write end, held open for the life of this process
+
+
+def _log_a_kill_of_this_process() -> None:
+    """A local attempt killed by a signal (``kill -9``, the OOM killer) can record nothing
+    itself, and submitit's local controller keeps the exit status to itself: a small watcher
+    process writes it into the job's log (stderr), where ``WAIT=1`` and ``make logs`` read it."""
+    if _watched:
+        return
+    read_end, write_end = os.pipe()  # not inherited by anything this process starts
+    try:
+        subprocess.Popen(
+            [sys.executable, "-c", _KILL_WATCHER, str(os.getpid())],
+            stdin=read_end,
+            stdout=subprocess.DEVNULL,
+            start_new_session=True,
+        )
+        _watched.append(write_end)
+    except OSError as e:
+        os.close(write_end)
+        log.warning("no watcher for a kill of this attempt: %s", e)
+    finally:
+        os.close(read_end)
 
 
 def _drop_pattern_folder(job_folder: Path) -> None:
@@ -244,8 +320,15 @@ def _near_time_limit(spec: ExperimentSpec, elapsed_s: float) -> bool:
 
 
 def _newest_step(run: RunFolder) -> int | None:
-    dirs = ckpt_io.committed_dirs(run.checkpoints)
-    return int(dirs[0].name.split("-")[1]) if dirs else None
+    """The newest committed checkpoint's step (its manifest and sizes checked): a folder that
+    never committed, or a stray ``step-old``, is none. Never raises: the crash handler calls
+    it before the ledger record."""
+    try:
+        latest = ckpt_io.latest_verified(run.checkpoints, need_replay=False, deep=False)
+    except Exception as e:  # the crash must be recorded whatever this finds
+        log.warning("the newest checkpoint's step is unknown: %s", e)
+        return None
+    return None if latest is None else latest.step
 
 
 def _setup_logging() -> None:

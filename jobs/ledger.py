@@ -18,7 +18,8 @@ from typing import Any
 
 log = logging.getLogger(__name__)
 
-CAUSES = ("finished", "already_finished", "preempted", "timeout", "crash", "failed")
+# budget: stopped at resources.budget_steps with a full checkpoint (resubmit with more to go on)
+CAUSES = ("finished", "already_finished", "preempted", "timeout", "crash", "failed", "budget")
 
 
 def _append(path: Path, record: dict[str, Any]) -> None:

@@ -20,6 +20,8 @@ from dqn_core.spec import (  # noqa: F401  (the sections, importable from here a
     ReplaySpec,
     ScheduleSpec,
     TrainingSpec,
+    control_character,
+    shown,
 )
 
 # An experiment name is a name, never a path: it names a file in jobs/experiments/ and a folder
@@ -70,13 +72,21 @@ class ResourcesSpec(Frozen):
     )
     max_failures: int = Field(3, ge=0, description="Crash resumes allowed before the run fails.")
     max_timeouts: int = Field(100, ge=0, description="Timeout requeues allowed.")
+    budget_steps: int | None = Field(
+        None,
+        gt=0,
+        description="Stop the run at this agent step with a full checkpoint: a budget for now, not "
+        "its science (resubmit with a larger one, or none, to go on); None: to schedule.total_steps.",
+    )
 
     @field_validator("extra_sbatch")
     @classmethod
     def _own_options_stay(cls, value: dict[str, str]) -> dict[str, str]:
         for key, v in value.items():
             if not re.fullmatch(r"[a-z][a-z0-9-]*", key):
-                raise ValueError(f"option {key!r}: expected an sbatch long option name like 'constraint'")
+                raise ValueError(
+                    f"option {shown(key)}: expected an sbatch long option name like 'constraint'"
+                )
             # sbatch takes any unambiguous prefix of a long option ("sig" is --signal)
             taken = sorted(r for r in RESERVED_SBATCH if r.startswith(key))
             if taken:
@@ -84,8 +94,12 @@ class ResourcesSpec(Frozen):
                     f"option {key!r} is (or abbreviates) {taken[0]!r}, which the project or another "
                     "resources.* field sets"
                 )
-            if any(ord(ch) < 32 or ord(ch) == 127 for ch in v):
-                raise ValueError(f"option {key!r}: control characters are not allowed in its value")
+            where = control_character(v)
+            if where is not None:
+                raise ValueError(
+                    f"option {shown(key)}: control characters (newlines, tabs, U+0080-U+009F, U+2028, "
+                    f"U+2029) are not allowed in its value: {where} of {shown(v)}"
+                )
         return value
 
 
@@ -100,6 +114,33 @@ class FaultSpec(Frozen):
     )
 
 
+class EvaluationResourcesSpec(Frozen):
+    """Where the evaluation that follows training runs on SLURM: its own job, CPU only by
+    default, so a GPU training job never waits on it."""
+
+    partition: str | None = Field(None, description="SLURM partition (None: the cluster's default).")
+    gpus: int = Field(0, ge=0, description="GPUs per evaluation job (0: CPU only).")
+    cpus: int = Field(2, ge=1, description="CPU cores per evaluation job (one game process each).")
+    mem_gb: int = Field(8, ge=1, description="Memory per evaluation job (GiB).")
+    time_limit_min: int = Field(240, ge=1, description="Wall-clock limit of one evaluation job (minutes).")
+    account: str | None = Field(None, description="SLURM account to charge (None: the default).")
+    qos: str | None = Field(None, description="SLURM quality of service (None: the default).")
+
+
+class EvaluationSpec(Frozen):
+    """Evaluation that follows training: each checkpoint a training attempt commits is
+    evaluated under the full protocol, in its own process or job, into RESULTS."""
+
+    follow: bool = Field(
+        True, description="Evaluate each checkpoint as it is written (false: only make analyze does)."
+    )
+    episodes: int = Field(100, ge=1, le=100_000, description="Games per checkpoint (the protocol: 100).")
+    max_episode_steps: int = Field(
+        27_000, ge=1, le=1_000_000, description="Agent steps before a game is cut (the protocol: 27,000)."
+    )
+    resources: EvaluationResourcesSpec = Field(default_factory=EvaluationResourcesSpec)
+
+
 class ExperimentSpec(TrainingSpec):
     """A training spec with a name, the resources of its jobs and its fault drills."""
 
@@ -111,6 +152,7 @@ class ExperimentSpec(TrainingSpec):
     )
     resources: ResourcesSpec = Field(default_factory=ResourcesSpec)
     fault: FaultSpec = Field(default_factory=FaultSpec)
+    evaluation: EvaluationSpec = Field(default_factory=EvaluationSpec)
 
     @model_validator(mode="after")
     def _fits_its_resources(self) -> ExperimentSpec:

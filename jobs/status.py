@@ -108,6 +108,28 @@ def slurm_state(job_id: str) -> tuple[bool, str | None]:
     return out.returncode == 0 or "Invalid job id" in out.stderr, None
 
 
+# squeue reasons (%r) of a job that waits for something that will not come by itself
+NEVER_RUNS = {
+    r: "it cannot run as submitted: make cancel, then submit with resources.* that fit the cluster"
+    for r in (
+        "PartitionConfig", "PartitionNodeLimit", "PartitionTimeLimit", "BadConstraints",
+        "InvalidAccount", "InvalidQOS",
+    )
+}  # fmt: skip
+
+
+def slurm_reason(job_id: str) -> str | None:
+    """Why squeue says a job waits (``%r``: Resources, Priority, PartitionConfig, ...), or None."""
+    try:
+        out = subprocess.run(
+            ["squeue", "-h", "-j", job_id, "-o", "%r"], capture_output=True, text=True, timeout=30
+        )
+    except (OSError, subprocess.TimeoutExpired):
+        return None
+    words = out.stdout.split()
+    return words[0] if out.returncode == 0 and words and words[0] != "None" else None
+
+
 def run_status(run: RunFolder) -> RunStatus | None:
     """One run's line; a run folder whose files hold values of the wrong kind is listed as
     ``unreadable`` with the reason, never a crash of the whole table."""
@@ -134,15 +156,24 @@ def _run_status(run: RunFolder) -> RunStatus | None:
         )  # fmt: skip
     latest = ckpt_io.latest_verified(run.checkpoints, need_replay=False, deep=False)
     newest = None if latest is None else latest.step
+    final_error = None
+    if latest is not None and newest is not None and newest >= total:
+        try:  # "finished" as submit and the trainer judge it: the final checkpoint hashed whole
+            ckpt_io.verify(latest.path, deep=True)
+        except ckpt_io.CheckpointError as e:
+            final_error = f"the final checkpoint fails verification ({e}); make submit resumes before it"
     progress = read_json(run.progress) or {}
-    step = int(progress.get("step", newest or 0))
+    step = progress.get("step", newest or 0)
+    if not isinstance(step, int) or isinstance(step, bool):
+        log.warning("%s: step %r is not an integer; ignored", run.progress, step)
+        progress, step = {}, newest or 0
     records = ledger.read(run.ledger)
     summary = ledger.summarize(records)
     info = job_info(run)
     live = live_state(info)
     last = summary.last or {}
-    error = None
-    if newest is not None and newest >= total:
+    error = final_error
+    if newest is not None and newest >= total and final_error is None:
         state = "finished"
     elif last.get("cause") == "failed":
         state, error = "failed", last.get("error")
@@ -155,6 +186,12 @@ def _run_status(run: RunFolder) -> RunStatus | None:
         state = "stopped" if records else "lost"
     if state != "failed" and last.get("cause") == "crash":
         error = last.get("error")
+    if live == "PENDING" and info is not None and info["cluster"] == "slurm":
+        reason = slurm_reason(str(info["job_id"]))
+        if reason:
+            error = f"pending: the scheduler says {reason}" + (
+                f" ({NEVER_RUNS[reason]})" if reason in NEVER_RUNS else ""
+            )
     logs = Path(info["logs"]) if info else None
     log_age = time.time() - logs.stat().st_mtime if logs and logs.exists() else None
     sps = progress.get("steps_per_s")

@@ -6,6 +6,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import re
 import shlex
 import shutil
 import signal
@@ -30,7 +31,7 @@ from jobs.job import TrainingJob, warning_signal
 from jobs.spec import CLUSTERS, ExperimentSpec
 from jobs.status import process_start_ticks
 
-RESUBMIT_MAY_CHANGE = ("resources", "fault")  # spec sections a resubmit may change
+RESUBMIT_MAY_CHANGE = ("resources", "fault", "evaluation")  # spec sections a resubmit may change
 SUBMITIT_NEVER_REFUSES = 1_000_000  # submitit's timeout countdown; ours is resources.max_timeouts
 
 
@@ -74,12 +75,16 @@ def check_run_folder(spec: ExperimentSpec, runs_root: Path) -> tuple[RunFolder, 
                 "restore it, or move the run folder aside to start afresh"
             ) from None
         _refuse_other_science(run, stored.model_dump(mode="json"), spec)
+    # deep=False still hashes state.json, which refuse_unresumable reads: a corrupt one is
+    # skipped here as the trainer skips it, never a decode error
     latest = ckpt_io.latest_verified(run.checkpoints, need_replay=False, deep=False)
     if latest is not None:
         try:
             refuse_unresumable(latest, SimpleNamespace(observation=spec.env.observation))
         except NotResumable as e:
             raise SpecError(str(e)) from None
+        except ckpt_io.CheckpointError as e:  # changed since it verified: the trainer will judge it
+            print(f"warning: {e}", file=sys.stderr)
     finished = latest is not None and latest.step >= spec.schedule.total_steps
     if finished and latest is not None:  # "finished" only when the final checkpoint is whole
         try:
@@ -145,23 +150,98 @@ def _diff(a: Any, b: Any, prefix: str = "") -> Iterator[str]:
         yield prefix.rstrip(".")
 
 
+SINFO_NODES = ["sinfo", "-h", "-N", "-o", "%P %c %m %G"]  # a line per node and partition
+
+
+@dataclass(frozen=True)
+class NodeSize:
+    cpus: int
+    mem_mb: int
+    gpus: int
+
+
+def _gres_gpus(gres: str) -> int:
+    """GPUs in a node's ``%G``: ``gpu:a100:4(S:0-1),shard:8`` -> 4; ``(null)`` -> 0."""
+    total = 0
+    for item in re.sub(r"\([^)]*\)", "", gres).split(","):
+        fields = item.strip().split(":")
+        if fields[0] == "gpu":
+            total += int(fields[-1]) if len(fields) > 1 and fields[-1].isdigit() else 1
+    return total
+
+
+def parse_sinfo_nodes(text: str) -> tuple[dict[str, list[NodeSize]], str | None]:
+    """``sinfo -h -N -o '%P %c %m %G'`` -> (each partition's nodes, the default partition)."""
+    nodes: dict[str, list[NodeSize]] = {}
+    default = None
+    for line in text.splitlines():
+        parts = line.split()
+        if len(parts) < 3:
+            continue
+        name = parts[0].rstrip("*")
+        if parts[0].endswith("*"):
+            default = name
+        try:
+            size = NodeSize(
+                int(parts[1].rstrip("+")), int(parts[2].rstrip("+")), _gres_gpus(" ".join(parts[3:]))
+            )
+        except ValueError:
+            continue
+        nodes.setdefault(name, []).append(size)
+    return nodes, default
+
+
+def check_partition_fit(spec: ExperimentSpec, nodes: dict[str, list[NodeSize]], default: str | None) -> None:
+    """SpecError when no node of the job's partition has the CPUs, memory and GPUs it asks for
+    (SLURM would queue it and leave it pending for good, reason ``PartitionConfig``)."""
+    r = spec.resources
+    if r.partition is not None and nodes and r.partition not in nodes:
+        raise SpecError(
+            f"resources.partition: {r.partition!r} is not a partition of this cluster; "
+            f"sinfo lists: {', '.join(sorted(nodes))}"
+        )
+    name = r.partition or default
+    sizes = nodes.get(name or "", [])
+    if not sizes:
+        return
+    where = f"the nodes of partition {name!r}"
+    most = NodeSize(max(n.cpus for n in sizes), max(n.mem_mb for n in sizes), max(n.gpus for n in sizes))
+    if r.cpus > most.cpus:
+        raise SpecError(
+            f"resources.cpus: {r.cpus} CPUs per job, but {where} have at most {most.cpus}; "
+            f"ask for at most that (OVERRIDES='resources.cpus={most.cpus}'), or another resources.partition"
+        )
+    if r.mem_gb * 1024 > most.mem_mb:
+        raise SpecError(
+            f"resources.mem_gb: {r.mem_gb} GiB per job, but {where} have at most {most.mem_mb} MB "
+            f"({most.mem_mb // 1024} GiB); lower resources.mem_gb (and replay.capacity with it), "
+            "or choose another resources.partition"
+        )
+    if r.gpus > most.gpus:
+        has = f"at most {most.gpus}" if most.gpus else "none"
+        raise SpecError(
+            f"resources.gpus: {r.gpus} GPUs per job, but {where} have {has}; "
+            f"OVERRIDES='resources.gpus={most.gpus}', or another resources.partition"
+        )
+    if not any(n.cpus >= r.cpus and n.mem_mb >= r.mem_gb * 1024 and n.gpus >= r.gpus for n in sizes):
+        raise SpecError(
+            f"resources.*: no node of partition {name!r} has {r.cpus} CPUs, {r.mem_gb} GiB and "
+            f"{r.gpus} GPUs together; its nodes: "
+            + ", ".join(sorted({f"{n.cpus} CPUs/{n.mem_mb} MB/{n.gpus} GPUs" for n in sizes}))
+        )
+
+
 def check_cluster_fit(spec: ExperimentSpec, cluster: str, runs_root: Path) -> None:
     """Refuse, before anything is submitted, a spec the cluster cannot run."""
     if cluster != "slurm":
         return
     _check_checkpoint_reachable(spec, runs_root)
-    if spec.resources.partition is None:
-        return
     try:
-        out = subprocess.run(["sinfo", "-h", "-o", "%P"], capture_output=True, text=True, timeout=30)
+        out = subprocess.run(SINFO_NODES, capture_output=True, text=True, timeout=30)
     except (OSError, subprocess.TimeoutExpired):
         return  # cannot ask; sbatch will say
-    partitions = sorted({p.strip().rstrip("*") for p in out.stdout.split() if p.strip()})
-    if partitions and spec.resources.partition not in partitions:
-        raise SpecError(
-            f"resources.partition: {spec.resources.partition!r} is not a partition of this cluster; "
-            f"sinfo lists: {', '.join(partitions)}"
-        )
+    if out.returncode == 0:
+        check_partition_fit(spec, *parse_sinfo_nodes(out.stdout))
 
 
 def _check_checkpoint_reachable(spec: ExperimentSpec, runs_root: Path) -> None:
@@ -195,6 +275,33 @@ def _check_checkpoint_reachable(spec: ExperimentSpec, runs_root: Path) -> None:
         )
 
 
+def newest_step(run: RunFolder) -> int:
+    """The newest committed checkpoint's step (sizes checked), 0 when there is none."""
+    latest = ckpt_io.latest_verified(run.checkpoints, need_replay=False, deep=False)
+    return 0 if latest is None else latest.step
+
+
+def check_cluster_fits(specs: list[ExperimentSpec], cluster: str, runs_root: Path) -> None:
+    """:func:`check_cluster_fit` for every spec, asking the cluster once per distinct set of
+    resources (a sweep of a thousand runs asks sinfo a handful of times, not a thousand)."""
+    asked: set[str] = set()
+    for spec in specs:
+        key = spec.resources.model_dump_json()
+        if key in asked:
+            if cluster == "slurm":
+                _check_checkpoint_reachable(spec, runs_root)
+            continue
+        asked.add(key)
+        check_cluster_fit(spec, cluster, runs_root)
+
+
+def local_slots(spec: ExperimentSpec) -> int:
+    """How many runs of ``spec``'s size this machine trains at once: its usable cores over
+    ``resources.cpus`` (at least one)."""
+    cores = len(os.sched_getaffinity(0))
+    return max(1, cores // min(spec.resources.cpus, cores))
+
+
 def python_ignoring_early_warnings() -> str:
     """The command that starts an attempt's Python with the warning signal ignored.
 
@@ -203,18 +310,43 @@ def python_ignoring_early_warnings() -> str:
     pre-emption's USR2) in that window killed the attempt for good, with no requeue and no
     ledger record. An ignored signal stays ignored through exec, until a handler replaces it;
     a warning ignored so early is covered by the SIGTERM checkpoint at the time limit."""
+    return _python_command()
+
+
+def _python_command(slots: Path | None = None, max_running: int = 0) -> str:
+    """:func:`python_ignoring_early_warnings`; with ``slots``, the attempt first waits for one
+    of ``max_running`` slot locks in that folder (``flock``, held by the attempt's Python through
+    exec, dropped by the kernel when it ends): a local sweep trains at most that many at once."""
     name = signal.Signals(warning_signal()).name.removeprefix("SIG")
-    script = f'trap "" {name}; exec "$0" "$@"'
+    start = 'exec "$0" "$@"'
+    if slots is not None:
+        slot = f"{shlex.quote(str(slots))}/slot-$i"
+        start = (
+            f"while :; do i=0; while [ $i -lt {max_running} ]; do exec 9>{slot}; "
+            f'flock -n 9 && exec "$0" "$@"; i=$((i+1)); done; sleep 5; done'
+        )
+    script = f'trap "" {name}; {start}'
     return f"sh -c {shlex.quote(script)} {shlex.quote(sys.executable)}"
 
 
-def make_executor(spec: ExperimentSpec, cluster: str, folder: Path) -> submitit.Executor:
-    """Map ``spec.resources`` onto submitit's parameters for ``cluster``."""
-    r = spec.resources
+def make_executor(
+    spec: ExperimentSpec,
+    cluster: str,
+    folder: Path,
+    max_running: int | None = None,
+    resources: Any = None,
+) -> submitit.Executor:
+    """Map ``spec.resources`` (or ``resources``: the evaluation's) onto submitit's parameters
+    for ``cluster``; ``max_running``: an array's throttle (SLURM's ``%N``, locally slot locks)."""
+    r = spec.resources if resources is None else resources
     executor: submitit.Executor
     # the job decides timeout or pre-emption and caps timeouts (resources.max_timeouts) itself,
     # from the ledger: submitit's own countdown must never refuse a requeue first
-    python = python_ignoring_early_warnings()
+    slots = None
+    if cluster == "local" and max_running:
+        slots = folder.parent / "slots"
+        slots.mkdir(parents=True, exist_ok=True)
+    python = _python_command(slots, max_running or 0)
     if cluster == "local":  # the local executor itself: AutoExecutor hides its timeout options
         executor = submitit.LocalExecutor(
             folder=folder, max_num_timeout=SUBMITIT_NEVER_REFUSES, python=python
@@ -235,18 +367,20 @@ def make_executor(spec: ExperimentSpec, cluster: str, folder: Path) -> submitit.
         "nodes": 1,
     }
     if cluster == "local":
-        params["signal_delay_s"] = r.warning_lead_s  # else submitit's 30 s
+        params["signal_delay_s"] = getattr(r, "warning_lead_s", 30)  # else submitit's 30 s
     if cluster == "slurm":
+        if max_running:
+            params["slurm_array_parallelism"] = max_running
         if r.gpus:
             params["gpus_per_node"] = r.gpus
-        params["slurm_signal_delay_s"] = r.warning_lead_s
+        params["slurm_signal_delay_s"] = getattr(r, "warning_lead_s", 30)
         if r.partition:
             params["slurm_partition"] = r.partition
         if r.account:
             params["slurm_account"] = r.account
         if r.qos:
             params["slurm_qos"] = r.qos
-        params["slurm_additional_parameters"] = {"requeue": True, **r.extra_sbatch}
+        params["slurm_additional_parameters"] = {"requeue": True, **getattr(r, "extra_sbatch", {})}
     executor.update_parameters(**params)
     return executor
 
@@ -279,20 +413,43 @@ def _topmost_missing(path: Path) -> Path:
 
 
 def submit(
-    specs: list[ExperimentSpec], runs: list[RunFolder], runs_root: Path, cluster: str
+    specs: list[ExperimentSpec],
+    runs: list[RunFolder],
+    runs_root: Path,
+    cluster: str,
+    max_running: int | None = None,
+    array_name: str | None = None,
+    records: list[dict[str, Any]] | None = None,
+    results_root: Path | None = None,
+    follow: bool = False,
 ) -> list[Submitted]:
-    """Write each run's spec.json, then submit all runs (one job array when several). ``runs``:
-    each spec's run folder, as :func:`check_run_folder` accepted it."""
-    # one submitit folder per submission: a job array shares it
-    logs = runs[0].logs if len(runs) == 1 else experiment_logs(runs_root, specs[0].name, "array")
-    executor = make_executor(specs[0], cluster, logs / "%j")
+    """Write each run's spec.json (and a sweep's ``variant.json``, ``records``), then submit
+    all runs (one job array when several, at most ``max_running`` at once). ``runs``: each
+    spec's run folder, as :func:`check_run_folder` accepted it. ``results_root``/``follow``:
+    where the evaluation that follows training writes, recorded in each run folder."""
+    # one submitit folder per submission: a job array shares it (a sweep's under its name)
+    logs = (
+        runs[0].logs
+        if len(runs) == 1 and array_name is None
+        else experiment_logs(runs_root, array_name or specs[0].name, "array")
+    )
+    created = {_topmost_missing(run.root) for run in runs if not run.root.exists()}
+    if logs != runs[0].logs and not logs.exists():
+        created.add(_topmost_missing(logs))
+    executor = make_executor(specs[0], cluster, logs / "%j", max_running=max_running)
     created = {_topmost_missing(run.root) for run in runs if not run.root.exists()}
     if len(runs) > 1 and not logs.exists():
         created.add(_topmost_missing(logs))
-    for spec, run in zip(specs, runs, strict=True):
+    for i, (spec, run) in enumerate(zip(specs, runs, strict=True)):
         run.root.mkdir(parents=True, exist_ok=True)
         if not run.spec_path.exists():
             atomic_write_text(run.spec_path, spec.to_json())
+        if records is not None:
+            from jobs.sweep import write_record
+
+            write_record(run, records[i])
+        if results_root is not None:
+            record_evaluation(run, results_root, follow)
     jobs_: list[Any] = []
     detach = _detached_stdio(logs / "controller.log") if cluster == "local" else contextlib.nullcontext()
     try:
@@ -326,12 +483,34 @@ def submit(
     return out
 
 
+def record_evaluation(run: RunFolder, results_root: Path, follow: bool) -> Path:
+    """Write ``evaluation.json``: the RESULTS the evaluation that follows training writes to
+    and whether it is on. A RESULTS recorded before is kept (a resubmit must not split one
+    run's tables over two roots); returns the RESULTS in force."""
+    wanted = str(results_root.resolve())
+    try:
+        old = json.loads(run.evaluation_path.read_text())
+        kept = old["results"] if isinstance(old, dict) and isinstance(old.get("results"), str) else None
+    except (OSError, ValueError):
+        kept = None
+    if kept is not None and kept != wanted:
+        print(
+            f"note: {run.root} evaluates into {kept}, as first submitted (RESULTS={results_root} "
+            "is not used for it; move evaluation.json aside to change that)",
+            file=sys.stderr,
+        )
+    record = {"results": kept or wanted, "follow": follow}
+    atomic_write_text(run.evaluation_path, json.dumps(record) + "\n")
+    return Path(record["results"])
+
+
 def submit_command(
-    command: list[str], spec: ExperimentSpec, log_dir: Path, name: str, wait: bool
+    command: list[str], spec: ExperimentSpec, log_dir: Path, name: str, wait: bool, resources: Any = None
 ) -> tuple[str, str]:
-    """Run ``command`` as one SLURM job with ``spec``'s resources (requeued like a training
-    job), logs under ``log_dir``; returns (job id, log path). ``wait``: until it ends."""
-    executor = make_executor(spec, "slurm", log_dir / "%j")
+    """Run ``command`` as one SLURM job with ``spec``'s resources (or ``resources``; requeued
+    like a training job), logs under ``log_dir``; returns (job id, log path). ``wait``: until
+    it ends."""
+    executor = make_executor(spec, "slurm", log_dir / "%j", resources=resources)
     executor.update_parameters(name=name)
     job = executor.submit(submitit.helpers.CommandFunction(command, cwd=str(Path.cwd())))
     if wait:

@@ -134,9 +134,9 @@ def test_status_of_torn_files_is_unreadable_not_a_crash(tmp_path):
     s = status.run_status(run)
     assert s is not None and s.state == "unreadable" and "spec" in (s.error or "")
     run = _run(tmp_path / "b")
-    run.progress.write_text('{"step": "many"}')
+    run.progress.write_text('{"step": "many"}')  # a wrong-typed progress.json: ignored (issue 21)
     s = status.run_status(run)
-    assert s is not None and s.state == "unreadable"
+    assert s is not None and s.state == "not submitted" and s.step == 0
 
 
 @pytest.mark.parametrize(

@@ -1,0 +1,100 @@
+"""Evaluation that follows training: each committed checkpoint starts an evaluation of the run.
+
+The training attempt only *starts* it, as a command (``python -m analysis follow ...``) in a
+process or job of its own: on SLURM a job with ``evaluation.resources`` (CPU only by default),
+never inside the training job's allocation; locally a detached process at the lowest CPU
+priority. Nothing here can fail or slow training: every error is logged and swallowed. The
+command is idempotent (a checkpoint already in the tables is skipped) and one at a time per run
+(a lock): a start while another evaluation runs leaves the new checkpoint to that one, and an
+evaluation lost to a kill is redone by the next start, the last one at the end of the attempt.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+from dqn_core.run_folder import RunFolder
+from jobs.spec import ExperimentSpec
+
+log = logging.getLogger(__name__)
+REPO = Path(__file__).resolve().parents[1]
+
+
+def record_of(run: RunFolder) -> dict[str, Any] | None:
+    """``evaluation.json`` when it asks for evaluation to follow, else None."""
+    try:
+        record = json.loads(run.evaluation_path.read_text())
+    except (OSError, ValueError):
+        return None
+    if (
+        not isinstance(record, dict)
+        or record.get("follow") is not True
+        or not isinstance(record.get("results"), str)
+    ):
+        return None
+    return record
+
+
+def command(spec: ExperimentSpec, runs_root: str, results: str) -> list[str]:
+    """The evaluation of one run, as the analysis stage's own command line."""
+    e = spec.evaluation
+    return [
+        sys.executable, "-m", "analysis", "follow", "--exp", spec.name, "--seed", str(spec.seed),
+        "--runs", str(Path(runs_root).resolve()), "--results", results,
+        "--episodes", str(e.episodes), "--max-episode-steps", str(e.max_episode_steps),
+    ]  # fmt: skip
+
+
+def start(spec: ExperimentSpec, run: RunFolder, runs_root: str, cluster: str) -> str | None:
+    """Start the evaluation that follows training, if the run folder asks for it; returns
+    what was started (a job id or a PID) or None. Never raises."""
+    try:
+        record = record_of(run)
+        if record is None:
+            return None
+        cmd = command(spec, runs_root, record["results"])
+        if cluster == "slurm":
+            from jobs.submit import submit_command
+
+            job_id, _ = submit_command(
+                cmd, spec, run.logs / "evaluation", f"eval-{spec.name}-{spec.seed}", wait=False,
+                resources=spec.evaluation.resources,
+            )  # fmt: skip
+            log.info("evaluation of %s seed %d submitted as SLURM job %s", spec.name, spec.seed, job_id)
+            return job_id
+        run.logs.mkdir(parents=True, exist_ok=True)
+        with open(run.logs / "evaluation.log", "ab") as out:
+            proc = subprocess.Popen(
+                ["nice", "-n", "19", *cmd],
+                cwd=REPO,
+                stdin=subprocess.DEVNULL,
+                stdout=out,
+                stderr=out,
+                start_new_session=True,  # outlives this attempt; a cancel of it is not ours
+            )
+        log.info("evaluation of %s seed %d started (pid %d)", spec.name, spec.seed, proc.pid)
+        return str(proc.pid)
+    except Exception as e:
+        log.warning("evaluation of %s seed %d not started: %s", spec.name, spec.seed, e)
+        return None
+
+
+def waiting(run: RunFolder, results: str | Path) -> list[int]:
+    """The committed checkpoints of ``run`` with no summary row under ``results`` yet (any
+    protocol: a cheap look at file names, for status and resubmits)."""
+    from dqn_core import checkpoint as ckpt_io
+
+    name, seed = run.experiment, run.seed
+    part = Path(results) / "summary" / f"experiment={name}" / f"seed={seed}"
+    done = {p.name.split("-")[1] for p in part.glob("ckpt-*.parquet")} if part.is_dir() else set()
+    steps = []
+    for d in ckpt_io.committed_dirs(run.checkpoints):
+        step = ckpt_io.step_of_name(d)
+        if step is not None and f"{step:010d}" not in done and (d / ckpt_io.MANIFEST).exists():
+            steps.append(step)
+    return sorted(steps)
