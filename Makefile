@@ -56,13 +56,13 @@ submit: venv
 		$(if $(EVAL_FOLLOW),--follow "$$EVAL_FOLLOW")
 
 status: venv
-	@$(PY) -m jobs status --runs "$$RUNS"
+	@$(PY) -m jobs status --runs "$$RUNS" --sweep "$$SWEEP"
 
 logs: venv
 	@$(PY) -m jobs logs $(RUN_ARGS)
 
 cancel: venv
-	@$(PY) -m jobs cancel $(RUN_ARGS)
+	@$(PY) -m jobs cancel $(RUN_ARGS) --sweep "$$SWEEP"
 
 test: venv
 	$(PY) -m pytest -q $(PYTEST_ARGS)
@@ -78,11 +78,11 @@ slurm-up:
 	@bash scripts/slurm-up.sh
 
 analyze: venv
-	@$(PY) -m analysis evaluate $(RUN_ARGS) --results "$$RESULTS" --episodes "$$EPISODES" --cluster "$$CLUSTER" \
+	@$(PY) -m analysis evaluate $(RUN_ARGS) --sweep "$$SWEEP" --results "$$RESULTS" --episodes "$$EPISODES" --cluster "$$CLUSTER" \
 		$(WAIT_FLAG) $(if $(MAX_EPISODE_STEPS),--max-episode-steps "$$MAX_EPISODE_STEPS")
 
 compare: venv
-	@$(PY) -m analysis compare --exps "$$EXPS" --by "$$BY" --results "$$RESULTS" --episodes "$$EPISODES" \
+	@$(PY) -m analysis compare --exps "$$EXPS" --sweep "$$SWEEP" --runs "$$RUNS" --by "$$BY" --results "$$RESULTS" --episodes "$$EPISODES" \
 		$(if $(MAX_EPISODE_STEPS),--max-episode-steps "$$MAX_EPISODE_STEPS")
 
 videos: venv
@@ -90,7 +90,7 @@ videos: venv
 		$(if $(MAX_EPISODE_STEPS),--max-episode-steps "$$MAX_EPISODE_STEPS")
 
 publish: venv
-	@$(PY) -m analysis publish --exps "$$EXPS" --runs "$$RUNS" --results "$$RESULTS" --out "$$PUBLISHED" \
+	@$(PY) -m analysis publish --exps "$$EXPS" --sweep "$$SWEEP" --runs "$$RUNS" --results "$$RESULTS" --out "$$PUBLISHED" \
 		--episodes "$$EPISODES" $(if $(MAX_EPISODE_STEPS),--max-episode-steps "$$MAX_EPISODE_STEPS")
 
 bench: venv

@@ -284,6 +284,24 @@ def cmd_publish(args: argparse.Namespace) -> int:
     return 0
 
 
+def _for_sweep(args: argparse.Namespace) -> int:
+    """``SWEEP=<name>``: the command over every variant of that sweep (EXP or EXPS must then be
+    empty); the exit status is the worst of them."""
+    from dqn_core.run_folder import sweeps_of
+
+    sweeps = sweeps_of(args.runs)
+    cells = sweeps.get(args.sweep)
+    if not cells:
+        known = ", ".join(sorted(sweeps)) or "none"
+        raise UsageError(f"SWEEP={args.sweep!r}: no sweep of that name under {args.runs}; sweeps: {known}")
+    if getattr(args, "exp", "") or getattr(args, "exps", ""):
+        raise UsageError("give SWEEP or EXP/EXPS, not both")
+    if hasattr(args, "exps"):
+        args.exps = " ".join(cells)
+        return args.fn(args)
+    return max(args.fn(argparse.Namespace(**{**vars(args), "exp": cell})) for cell in cells)
+
+
 def _protocol_args(p: argparse.ArgumentParser) -> None:
     """EPISODES and MAX_EPISODE_STEPS, defaulting to the protocol's own (100 games, 27,000 steps)."""
     from analysis.protocol import Protocol
@@ -308,6 +326,7 @@ def main(argv: list[str] | None = None) -> int:
         p.set_defaults(fn=fn)
     p = sub.add_parser("compare")
     p.add_argument("--exps", default="")
+    p.add_argument("--runs", default="runs", help="where a SWEEP's variants are found")
     p.add_argument("--by", default="lives")
     p.add_argument("--results", default="results")
     _protocol_args(p)
@@ -319,9 +338,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", default="results/published")
     _protocol_args(p)
     p.set_defaults(fn=cmd_publish)
+    for q in sub.choices.values():
+        if q.prog.split()[-1] != "follow":
+            q.add_argument("--sweep", default="", help="a sweep's name: every variant of it")
     args = parser.parse_args(argv)
     try:
-        return args.fn(args)
+        return _for_sweep(args) if getattr(args, "sweep", "") else args.fn(args)
     except UsageError as e:
         print(f"error: {e}", file=sys.stderr)
         return EXIT_USAGE

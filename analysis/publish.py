@@ -11,11 +11,13 @@ own loop can re-evaluate them). Nothing is evaluated here: what is copied is wha
 from __future__ import annotations
 
 import json
+import logging
 import os
 import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
@@ -29,6 +31,7 @@ from dqn_core.envs import ACTION_NAMES
 from dqn_core.run_folder import RunFolder
 from jobs.spec import ExperimentSpec
 
+log = logging.getLogger(__name__)
 EPISODES_MAX_BYTES = 5 * 2**20  # per run: the episodes (with their actions) above this stay out
 # Written into every publication: the mark that lets a later publish replace the folder. A folder
 # without it is someone else's (run folders, tables, notes) and is never replaced.
@@ -51,8 +54,18 @@ def _copy(src: Path, dest: Path, out: Published) -> None:
 
 
 def _evaluated(results: Path, table: str, spec: ExperimentSpec, protocol: Protocol) -> list[Path]:
+    """The run's table files under ``protocol`` that read as Parquet; an unreadable one (0
+    bytes, torn, not Parquet) is named in a warning and left out of the publication."""
     part = tables.partition_dir(results, table, spec.name, spec.seed)
-    return sorted(part.glob(f"ckpt-*-{protocol.protocol_id}.parquet"))
+    readable = []
+    for path in sorted(part.glob(f"ckpt-*-{protocol.protocol_id}.parquet")):
+        try:
+            pq.read_metadata(path)
+        except (OSError, pa.ArrowException) as e:
+            log.warning("%s is unreadable (%s): left out", path, e)
+            continue
+        readable.append(path)
+    return readable
 
 
 def _verified_as_measured(run: RunFolder, step: int, sha256: str) -> ck.Checkpoint | None:

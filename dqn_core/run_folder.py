@@ -170,3 +170,20 @@ class RunFolder:
     def progress(self) -> Path:
         """A small JSON file the trainer rewrites now and then: step, steps/s, time."""
         return self.root / "progress.json"
+
+
+def sweeps_of(runs_root: Path | str) -> dict[str, list[str]]:
+    """Each sweep under ``runs_root`` (as its runs' ``variant.json`` name it) -> its variants,
+    in the order their run folders sort. A run folder without the record is no sweep's."""
+    out: dict[str, list[str]] = {}
+    for run in find_runs(runs_root):
+        try:
+            record = json.loads(run.variant_path.read_text())
+        except (OSError, ValueError):
+            continue
+        name = record.get("sweep") if isinstance(record, dict) else None
+        if isinstance(name, str):
+            cells = out.setdefault(name, [])
+            if run.experiment not in cells:
+                cells.append(run.experiment)
+    return out

@@ -415,21 +415,41 @@ def _slurm_result_comes(s) -> bool:
 
 
 def cmd_status(args: argparse.Namespace) -> int:
-    from jobs.status import all_runs, format_table, run_status
+    """Every run, one line each, then one line per cell of each sweep; ``--sweep``: that
+    sweep's cells, then its runs."""
+    from dqn_core.run_folder import sweeps_of
+    from jobs.status import all_runs, format_sweep_table, format_table, run_status, squeue_snapshot
 
     runs = all_runs(runs_root_of(args.runs))
-    statuses = [s for s in (run_status(r) for r in runs) if s is not None]
+    sweeps = sweeps_of(args.runs)
+    if args.sweep:
+        if args.sweep not in sweeps:
+            known = ", ".join(sorted(sweeps)) or "none"
+            where = f"no sweep of that name under {args.runs} (sweeps: {known})"
+            raise SpecError(f"SWEEP={_shown(args.sweep)}: {where}")
+        sweeps = {args.sweep: sweeps[args.sweep]}
+        runs = [r for r in runs if r.experiment in sweeps[args.sweep]]
+    with squeue_snapshot():
+        statuses = [s for s in (run_status(r) for r in runs) if s is not None]
     if not statuses:
         print(f"no runs under {args.runs}")
         return 0
     print(format_table(statuses))
+    for name, cells in sorted(sweeps.items()):
+        print(f"\nsweep {name}: {len(cells)} cells")
+        print(format_sweep_table(statuses, cells))
     return 0
 
 
 def _selected_runs(args: argparse.Namespace) -> list:
-    from dqn_core.run_folder import RunFolder
+    from dqn_core.run_folder import RunFolder, sweeps_of
     from jobs.status import all_runs
 
+    if getattr(args, "sweep", "") and not args.exp:  # make cancel SWEEP=<name>: all its runs
+        cells = sweeps_of(args.runs).get(args.sweep)
+        if not cells:
+            raise SpecError(f"SWEEP={_shown(args.sweep)}: no sweep of that name under {args.runs}")
+        return [r for r in all_runs(Path(args.runs)) if r.experiment in cells]
     if not args.exp:
         raise SpecError("EXP is required, e.g. make logs EXP=image-50k-buffer SEED=0")
     runs = [r for r in all_runs(Path(args.runs)) if r.root.parent.name == args.exp]
@@ -536,6 +556,8 @@ def main(argv: list[str] | None = None) -> int:
         q.add_argument("--runs", default="runs")
         q.add_argument("--exp", default=None)
         q.add_argument("--seed", default=None)
+        if name in ("status", "cancel"):
+            q.add_argument("--sweep", default="", help="a sweep's name (make status lists them)")
         if name == "logs":
             q.add_argument("--no-follow", action="store_true")
         q.set_defaults(fn=fn)
@@ -545,6 +567,10 @@ def main(argv: list[str] | None = None) -> int:
     except SpecError as e:
         print(f"error: {e}", file=sys.stderr)
         return EXIT_USAGE
+    except OSError as e:  # a full disk, a vanished folder: one line, status 1 (a bug keeps its traceback)
+        where = f": {e.filename}" if e.filename else ""
+        print(f"error: {e.strerror or e}{where} (nothing was submitted after this)", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

@@ -14,6 +14,7 @@ from typing import Any
 
 from pydantic import BaseModel, ValidationError
 
+from dqn_core.spec import shown as _shown
 from jobs.spec import NAME_MAX_CHARS, NAME_PATTERN, ExperimentSpec
 
 EXPERIMENTS_DIR = Path(__file__).parent / "experiments"
@@ -83,12 +84,6 @@ def validate(data: dict[str, Any]) -> ExperimentSpec:
         raise SpecError(format_validation_error(e)) from None
 
 
-def _shown(value: object, limit: int = 80) -> str:
-    """``repr(value)``, cut to ``limit`` characters: a rejected value is never echoed in full."""
-    text = repr(value)
-    return text if len(text) <= limit else f"{text[:limit]}... ({len(text)} characters)"
-
-
 def _apply_override(data: dict[str, Any], item: str) -> str:
     """Set one ``dotted.path=value`` in ``data``; returns the dotted path."""
     key, sep, raw = item.partition("=")
@@ -128,7 +123,7 @@ def format_validation_error(error: ValidationError) -> str:
             msg = str(err.get("ctx", {}).get("error", err["msg"]))
             lines.append(f"{loc + ': ' if loc else ''}{msg}")
         else:
-            lines.append(f"{loc}: {err['msg']} (got {err.get('input')!r})")
+            lines.append(f"{loc}: {err['msg']} (got {_shown(err.get('input'))})")
     return "invalid spec:\n  " + "\n  ".join(lines)
 
 

@@ -5,10 +5,13 @@ No accounting database is needed: ``sacct`` is missing on many small clusters.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
+import shutil
 import subprocess
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -35,6 +38,9 @@ class RunStatus:
     steps_per_s: float | None
     eta_s: float | None
     error: str | None
+    eval_waiting: int | None = None  # committed checkpoints not yet in RESULTS (evaluation follows)
+    eval_mean: float | None = None  # the newest evaluated checkpoint's mean reward
+    eval_step: int | None = None
 
 
 def read_json(path: Path) -> dict[str, Any] | None:
@@ -92,10 +98,43 @@ def live_state(info: dict[str, Any] | None) -> str | None:
     return None
 
 
+_SNAPSHOT: dict[str, tuple[str, str]] | None = None  # job id -> (state, reason), while one is taken
+
+
+@contextlib.contextmanager
+def squeue_snapshot() -> Iterator[None]:
+    """One ``squeue`` for a whole status table (a thousand runs must not ask a thousand times):
+    every job and array task's state and reason, read once. Without SLURM, or when squeue gives
+    no answer, each run asks as before."""
+    global _SNAPSHOT
+    snapshot: dict[str, tuple[str, str]] | None = None
+    if shutil.which("squeue"):
+        try:
+            out = subprocess.run(
+                ["squeue", "-h", "-r", "-o", "%i %T %r"], capture_output=True, text=True, timeout=30
+            )
+            if out.returncode == 0:
+                snapshot = {}
+                for line in out.stdout.splitlines():
+                    parts = line.split(None, 2)
+                    if len(parts) >= 2:
+                        snapshot[parts[0]] = (parts[1], parts[2].strip() if len(parts) > 2 else "None")
+        except (OSError, subprocess.TimeoutExpired):
+            snapshot = None
+    _SNAPSHOT = snapshot
+    try:
+        yield
+    finally:
+        _SNAPSHOT = None
+
+
 def slurm_state(job_id: str) -> tuple[bool, str | None]:
     """(whether squeue answered, the job's state or None when it is not in the queue). squeue
     answers an id it no longer holds with "Invalid job id"; a controller that cannot be
     reached, or a time-out, is no answer: the caller must not take it for a job gone."""
+    if _SNAPSHOT is not None:
+        found = _SNAPSHOT.get(job_id)
+        return True, None if found is None else found[0]
     try:
         out = subprocess.run(
             ["squeue", "-h", "-j", job_id, "-o", "%T"], capture_output=True, text=True, timeout=30
@@ -120,6 +159,9 @@ NEVER_RUNS = {
 
 def slurm_reason(job_id: str) -> str | None:
     """Why squeue says a job waits (``%r``: Resources, Priority, PartitionConfig, ...), or None."""
+    if _SNAPSHOT is not None:
+        found = _SNAPSHOT.get(job_id)
+        return None if found is None or found[1] == "None" else found[1].split()[0]
     try:
         out = subprocess.run(
             ["squeue", "-h", "-j", job_id, "-o", "%r"], capture_output=True, text=True, timeout=30
@@ -182,8 +224,13 @@ def _run_status(run: RunFolder) -> RunStatus | None:
         state = "requeued" if (live == "PENDING" and requeued) else live.lower()
     elif info is None:
         state = "not submitted"
+    elif last.get("cause") == "budget":
+        state = "budget"  # stopped at resources.budget_steps: resubmit with a larger one to go on
     else:
         state = "stopped" if records else "lost"
+    waiting_for_slot = info is not None and info["cluster"] == "local" and last.get("event") == "submit"
+    if state == "running" and waiting_for_slot:
+        state = "queued"  # a local array task waiting for a slot (MAX_RUNNING)
     if state != "failed" and last.get("cause") == "crash":
         error = last.get("error")
     if live == "PENDING" and info is not None and info["cluster"] == "slurm":
@@ -197,7 +244,10 @@ def _run_status(run: RunFolder) -> RunStatus | None:
     sps = progress.get("steps_per_s")
     if not isinstance(sps, int | float) or isinstance(sps, bool):
         sps = None
-    eta = (total - step) / sps if sps and state in ("running", "requeued", "pending") else None
+    budget = (spec.get("resources") or {}).get("budget_steps")
+    target = budget if isinstance(budget, int) and not isinstance(budget, bool) and budget < total else total
+    eta = (target - step) / sps if sps and state in ("running", "requeued", "pending") else None
+    eval_waiting, eval_mean, eval_step = _evaluation(run)
     causes = ", ".join(f"{k} {v}" for k, v in sorted(summary.by_cause.items()))
     if summary.lost:
         causes += (", " if causes else "") + f"killed {summary.lost}"
@@ -206,7 +256,7 @@ def _run_status(run: RunFolder) -> RunStatus | None:
         int(spec.get("seed", -1)),
         state,
         step,
-        total,
+        target,
         newest,
         f"{summary.attempts} ({causes})" if causes else str(summary.attempts),
         str(info["job_id"]) if info else "-",
@@ -214,11 +264,73 @@ def _run_status(run: RunFolder) -> RunStatus | None:
         sps,
         eta,
         error,
+        eval_waiting,
+        eval_mean,
+        eval_step,
     )
+
+
+def _evaluation(run: RunFolder) -> tuple[int | None, float | None, int | None]:
+    """(checkpoints still waiting for the evaluation that follows training, the newest
+    evaluated mean reward and its step), from the RESULTS recorded in the run folder; Nones
+    where nothing is recorded or nothing is evaluated yet."""
+    from jobs import follow
+
+    try:
+        record = json.loads(run.evaluation_path.read_text())
+        results = Path(record["results"])
+    except (OSError, ValueError, TypeError, KeyError):
+        return None, None, None
+    waiting = len(follow.waiting(run, results)) if record.get("follow") is True else None
+    part = results / "summary" / f"experiment={run.experiment}" / f"seed={run.seed}"
+    files = sorted(part.glob("ckpt-*.parquet")) if part.is_dir() else []
+    for path in reversed(files):  # the newest that reads
+        try:
+            import pyarrow.parquet as pq
+
+            mean = pq.read_table(path, columns=["reward_mean"]).column(0)[0].as_py()
+            return waiting, float(mean), int(path.name.split("-")[1])
+        except Exception as e:
+            log.warning("%s is unreadable (%s); ignored", path, " ".join(str(e).split())[:120])
+    return waiting, None, None
 
 
 def all_runs(runs_root: Path) -> list[RunFolder]:
     return find_runs(runs_root)
+
+
+def format_sweep_table(statuses: list[RunStatus], cells: list[str]) -> str:
+    """One line per cell of a sweep: its seeds by state, the newest step, and the mean over
+    its seeds of each one's newest evaluated checkpoint (with how many seeds have one)."""
+    header = ["variant", "seeds", "done", "running", "queued", "failed", "newest step", "eval mean"]
+    header.append("eval waiting")
+    rows = [header]
+    for cell in cells:
+        mine = [s for s in statuses if s.experiment == cell]
+        count = {k: 0 for k in ("done", "running", "queued", "failed")}
+        for s in mine:
+            if s.state in ("finished", "budget"):
+                count["done"] += 1
+            elif s.state in ("running", "requeued"):
+                count["running"] += 1
+            elif s.state in ("queued", "pending"):
+                count["queued"] += 1
+            elif s.state in ("failed", "lost", "unreadable"):
+                count["failed"] += 1
+        means = [s.eval_mean for s in mine if s.eval_mean is not None]
+        waiting = [s.eval_waiting for s in mine if s.eval_waiting is not None]
+        rows.append(
+            [
+                cell,
+                str(len(mine)),
+                *(str(count[k]) for k in ("done", "running", "queued", "failed")),
+                str(max((s.step for s in mine), default=0)),
+                f"{sum(means) / len(means):.1f} ({len(means)} seeds)" if means else "-",
+                str(sum(waiting)) if waiting else "-",
+            ]
+        )
+    widths = [max(len(r[i]) for r in rows) for i in range(len(header))]
+    return "\n".join("  ".join(c.ljust(w) for c, w in zip(r, widths, strict=True)).rstrip() for r in rows)
 
 
 def format_table(statuses: list[RunStatus]) -> str:
@@ -233,6 +345,7 @@ def format_table(statuses: list[RunStatus]) -> str:
         "log age",
         "steps/s",
         "ETA",
+        "eval",
     ]
     rows = [header]
     for s in statuses:
@@ -248,6 +361,7 @@ def format_table(statuses: list[RunStatus]) -> str:
                 format_duration(s.log_age_s),
                 "-" if s.steps_per_s is None else f"{s.steps_per_s:.0f}",
                 format_duration(s.eta_s),
+                _eval_cell(s),
             ]
         )
     widths = [max(len(r[i]) for r in rows) for i in range(len(header))]
@@ -256,3 +370,9 @@ def format_table(statuses: list[RunStatus]) -> str:
         if s.error:
             lines.append(f"{s.experiment} seed {s.seed}: {s.state}: {s.error}")
     return "\n".join(lines)
+
+
+def _eval_cell(s: RunStatus) -> str:
+    """``18.7@500000, 2 waiting``: the newest evaluated mean at its step, and what waits."""
+    text = "-" if s.eval_mean is None else f"{s.eval_mean:.1f}@{s.eval_step}"
+    return text + (f", {s.eval_waiting} waiting" if s.eval_waiting else "")

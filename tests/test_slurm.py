@@ -174,8 +174,27 @@ def test_analysis_runs_as_a_slurm_job(tmp_path):
 
 def test_a_job_sbatch_refuses_leaves_nothing_behind(tmp_path):
     runs = tmp_path / "runs"
-    out = make("submit", "EXP=smoke-ram", "CLUSTER=slurm", f"RUNS={runs}", "OVERRIDES=resources.gpus=1")
+    out = make(
+        "submit", "EXP=smoke-ram", "CLUSTER=slurm", f"RUNS={runs}",
+        "OVERRIDES=resources.extra_sbatch.constraint=no-such-feature",
+    )  # fmt: skip
     assert out.returncode != 0 and "slurm refused the job" in out.stderr and "Traceback" not in out.stderr
+    assert not runs.exists()
+
+
+@pytest.mark.parametrize(
+    "overrides, refusal",
+    [
+        ("resources.cpus=1000", "resources.cpus: 1000 CPUs per job, but the nodes of partition 'debug' have"),
+        ("resources.mem_gb=100000", "resources.mem_gb: 100000 GiB per job, but the nodes of partition"),
+        ("resources.gpus=1", "resources.gpus: 1 GPUs per job, but the nodes of partition 'debug' have none"),
+    ],
+)  # fmt: skip
+def test_a_job_no_node_can_run_is_refused_not_left_pending(tmp_path, overrides, refusal):
+    """Issue 21 item 23: such a job was queued and left pending for good (PartitionConfig)."""
+    runs = tmp_path / "runs"
+    out = make("submit", "EXP=smoke-ram", "CLUSTER=slurm", f"RUNS={runs}", f"OVERRIDES={overrides}")
+    assert out.returncode == 2 and refusal in out.stderr and "Traceback" not in out.stderr, out.stderr
     assert not runs.exists()
 
 
