@@ -20,6 +20,8 @@ RESULTS ?= results
 EPISODES ?= 100
 EXPS ?=
 BY ?= lives
+STAT ?= iqm
+PROFILE_AT ?=
 MAX_EPISODE_STEPS ?=
 PUBLISHED ?= results/published
 PYTEST_ARGS ?=
@@ -29,16 +31,17 @@ EVAL_FOLLOW ?=
 
 # User values reach the commands as environment variables ("$$VAR"), never pasted into the
 # shell line: a quote, $ or ; in OVERRIDES is text for the spec parser, not shell syntax.
-export EXP SEED SEEDS OVERRIDES CLUSTER RUNS RESULTS EPISODES EXPS BY MAX_EPISODE_STEPS PUBLISHED SWEEP MAX_RUNNING EVAL_FOLLOW
+export EXP SEED SEEDS OVERRIDES CLUSTER RUNS RESULTS EPISODES EXPS BY STAT PROFILE_AT MAX_EPISODE_STEPS PUBLISHED SWEEP MAX_RUNNING EVAL_FOLLOW
 WAIT_FLAG := $(if $(filter 1 yes true,$(WAIT)),--wait)
 RUN_ARGS := --runs "$$RUNS" $(if $(EXP),--exp "$$EXP") $(if $(SEED),--seed "$$SEED")
 
-.PHONY: help venv submit status logs cancel test test-unit lint slurm-up analyze compare videos publish bench
+.PHONY: help venv submit status logs cancel test test-unit lint slurm-up analyze compare videos publish report bench
 
 help:
 	@echo "make submit EXP=<experiment> [SEED=n | SEEDS=0-4] [OVERRIDES='a.b=v ...'] [CLUSTER=auto|local|slurm|debug] [WAIT=1] [RUNS=runs/]"
 	@echo "make status | make logs EXP=.. SEED=.. | make cancel EXP=.. [SEED=..]"
-	@echo "make analyze EXP=.. | make compare EXPS='a b' [BY=lives|steps|hours] | make videos EXP=.. | make publish EXPS='a b'"
+	@echo "make analyze EXP=.. | make compare EXPS='a b' [BY=lives|steps|hours] [STAT=iqm|mean] | make videos EXP=.. | make publish EXPS='a b'"
+	@echo "make report [RESULTS=results] [RUNS=runs] [EXPS='a b'] (RESULTS/report/index.html: one page, opens from disk)"
 	@echo "make test | make test-unit (the quick tier) | make lint | make slurm-up | make bench"
 
 $(VENV)/.installed: pyproject.toml
@@ -82,7 +85,8 @@ analyze: venv
 		$(WAIT_FLAG) $(if $(MAX_EPISODE_STEPS),--max-episode-steps "$$MAX_EPISODE_STEPS")
 
 compare: venv
-	@$(PY) -m analysis compare --exps "$$EXPS" --sweep "$$SWEEP" --runs "$$RUNS" --by "$$BY" --results "$$RESULTS" --episodes "$$EPISODES" \
+	@$(PY) -m analysis compare --exps "$$EXPS" --sweep "$$SWEEP" --runs "$$RUNS" --by "$$BY" --stat "$$STAT" \
+		--profile-at "$$PROFILE_AT" --results "$$RESULTS" --episodes "$$EPISODES" \
 		$(if $(MAX_EPISODE_STEPS),--max-episode-steps "$$MAX_EPISODE_STEPS")
 
 videos: venv
@@ -93,5 +97,12 @@ publish: venv
 	@$(PY) -m analysis publish --exps "$$EXPS" --sweep "$$SWEEP" --runs "$$RUNS" --results "$$RESULTS" --out "$$PUBLISHED" \
 		--episodes "$$EPISODES" $(if $(MAX_EPISODE_STEPS),--max-episode-steps "$$MAX_EPISODE_STEPS")
 
+# RUNS left at its default and absent (a fresh clone, a copied RESULTS): a report without run status
+REPORT_RUNS = $(if $(and $(filter file,$(origin RUNS)),$(if $(wildcard $(RUNS)),,absent)),,$$RUNS)
+
+report: venv
+	@$(PY) -m analysis report --results "$$RESULTS" --runs "$(REPORT_RUNS)" --exps "$$EXPS" --sweep "$$SWEEP"
+
 bench: venv
 	$(PY) -m bench
+	$(PY) -m bench.orchestration

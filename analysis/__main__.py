@@ -1,5 +1,5 @@
-"""``python -m analysis evaluate|compare|videos|publish`` (the Makefile's analyze, compare, videos,
-publish).
+"""``python -m analysis evaluate|compare|videos|publish|report`` (the Makefile's analyze, compare,
+videos, publish, report).
 
 The only place of the analysis stage that reads argv. Exit status: 0 done; 1 some run could
 not be analysed (named; the others were), the SLURM analysis job failed, or an OS error (one
@@ -206,23 +206,42 @@ def cmd_follow(args: argparse.Namespace) -> int:
 
 def cmd_compare(args: argparse.Namespace) -> int:
     from analysis import plots, tables
-    from analysis.compare import BUDGETS, compare
+    from analysis.compare import BUDGETS, STATS, compare
 
     experiments = args.exps.split()
     if not experiments:
         raise UsageError('EXPS is required, e.g. EXPS="ram-50k-buffer image-50k-buffer"')
     if args.by not in BUDGETS:
         raise UsageError(f"BY={args.by!r}: choose one of {', '.join(BUDGETS)}")
+    if args.stat not in STATS:
+        raise UsageError(f"STAT={args.stat!r}: choose one of {', '.join(STATS)}")
+    profile_at = _budget(args.profile_at)
     protocol = _protocol(args)
     _folder(args.results, "RESULTS", "results", writable=True)
     try:
-        print(compare(Path(args.results), experiments, args.by, protocol.protocol_id))
+        options = {"stat": args.stat, "profile_at": profile_at}
+        print(compare(Path(args.results), experiments, args.by, protocol.protocol_id, **options))
     except LookupError as e:
         raise UsageError(f"{e} (under the protocol of EPISODES={protocol.episodes})") from None
     summary = tables.read(Path(args.results), "summary", protocol.protocol_id)
     plots.comparison_curves(summary, experiments, args.by, Path(args.results) / "plots")
     print(f"\nwritten under {args.results}/compare and {args.results}/plots")
     return 0
+
+
+def _budget(text: str | None) -> float | None:
+    """``PROFILE_AT``: empty (the largest budget every experiment reached) or a positive number."""
+    import math
+
+    if text in (None, ""):
+        return None
+    try:
+        value = float(text)
+    except ValueError:
+        value = float("nan")
+    if not math.isfinite(value) or value <= 0:
+        raise UsageError(f"PROFILE_AT={text!r}: expected a positive number of BY units (steps, lives, hours)")
+    return value
 
 
 def cmd_videos(args: argparse.Namespace) -> int:
@@ -284,6 +303,27 @@ def cmd_publish(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_report(args: argparse.Namespace) -> int:
+    """RESULTS/report/index.html: one static page of RESULTS (and of RUNS' run folders, when
+    given; a publication's own runs/ when RUNS is empty)."""
+    from analysis.report import PUBLICATION_MARKER, write_report
+
+    results = _folder(args.results, "RESULTS", "results", writable=True)
+    runs: Path | None = None
+    if args.runs:
+        runs = _folder(args.runs, "RUNS", "runs")
+        if not runs.is_dir():
+            raise UsageError(f"RUNS={args.runs!r} does not exist: name the run folders, or RUNS= for none")
+    elif (results / PUBLICATION_MARKER).is_file() and (results / "runs").is_dir():
+        runs = results / "runs"  # a publication's exported weights
+    try:
+        page = write_report(results, runs, args.exps.split())
+    except LookupError as e:
+        raise UsageError(str(e)) from None
+    print(f"report: {page} (open it in a browser; no server needed)")
+    return 0
+
+
 def _for_sweep(args: argparse.Namespace) -> int:
     """``SWEEP=<name>``: the command over every variant of that sweep (EXP or EXPS must then be
     empty); the exit status is the worst of them."""
@@ -328,6 +368,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--exps", default="")
     p.add_argument("--runs", default="runs", help="where a SWEEP's variants are found")
     p.add_argument("--by", default="lives")
+    p.add_argument("--stat", default="iqm")
+    p.add_argument("--profile-at", default="")
     p.add_argument("--results", default="results")
     _protocol_args(p)
     p.set_defaults(fn=cmd_compare)
@@ -338,6 +380,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", default="results/published")
     _protocol_args(p)
     p.set_defaults(fn=cmd_publish)
+    p = sub.add_parser("report")
+    p.add_argument("--exps", default="", help="empty: every experiment in RESULTS/summary")
+    p.add_argument("--runs", default="", help="run folders for the status of each run; empty: none")
+    p.add_argument("--results", default="results")
+    p.set_defaults(fn=cmd_report)
     for q in sub.choices.values():
         if q.prog.split()[-1] != "follow":
             q.add_argument("--sweep", default="", help="a sweep's name: every variant of it")

@@ -1,11 +1,15 @@
 """Comparison tables from the Parquet summary alone (never from run folders or checkpoints).
 
-Table 1 style: mean evaluation reward of each experiment at matched training budgets (steps,
-training lives or training hours). A cell is the mean over seeds with a 95% bootstrap CI over
-seeds when an experiment has two or more seeds, else that seed's mean with its CI over
-episodes; the table says which. A second table puts the final and the best checkpoint (best
-is selected after the fact, as the literature's best-snapshot numbers are) against published
-Breakout scores with human-normalised scores.
+Table 1 style: the evaluation reward of each experiment at matched training budgets (steps,
+training lives or training hours). A seed's score at a budget is the mean reward over episodes
+of its newest checkpoint within the budget; a cell gives the IQM and the mean of the seeds'
+scores, each with a 95% stratified bootstrap CI over seeds (analysis.stats, rliable's
+definitions). A cell of one seed has no interval over seeds: it is labelled "1 seed" and shows
+that seed's CI over its episodes, labelled so. The probability of improvement of every
+experiment over every other at every matched budget (of every budget kind) goes to
+``improvement``. A last table puts the final and the best checkpoint (best is selected after
+the fact, as the literature's best-snapshot numbers are) against published Breakout scores
+with human-normalised scores.
 """
 
 from __future__ import annotations
@@ -17,7 +21,7 @@ import pyarrow as pa
 import pyarrow.csv as pacsv
 import pyarrow.parquet as pq
 
-from analysis import science, tables
+from analysis import science, stats, tables
 from analysis.protocol import LITERATURE, human_normalized
 
 BUDGETS = {
@@ -25,12 +29,52 @@ BUDGETS = {
     "lives": ("training_lives", 1.0),
     "hours": ("train_wall_s", 1 / 3600),
 }
+UNITS = {"steps": "agent steps", "lives": "training lives", "hours": "training hours"}
+STATS = tuple(stats.STATISTICS)  # iqm, mean: STAT picks which the markdown shows first
+
+MATCHED_SCHEMA = pa.schema(
+    [
+        pa.field("budget_by", pa.string()),
+        pa.field("budget", pa.float64()),
+        pa.field("experiment", pa.string()),
+        pa.field("n_seeds", pa.int64()),
+        # over seeds (a 95% stratified bootstrap over seeds); the CIs null for one seed
+        pa.field("iqm", pa.float64()),
+        pa.field("iqm_ci_low", pa.float64()),
+        pa.field("iqm_ci_high", pa.float64()),
+        pa.field("mean", pa.float64()),
+        pa.field("mean_ci_low", pa.float64()),
+        pa.field("mean_ci_high", pa.float64()),
+        # as before: the mean, its CI over seeds, or over episodes for one seed (basis says)
+        pa.field("reward_mean", pa.float64()),
+        pa.field("ci_low", pa.float64()),
+        pa.field("ci_high", pa.float64()),
+        pa.field("basis", pa.string()),
+        pa.field("seeds", pa.string()),
+        pa.field("checkpoint_steps", pa.string()),
+    ]
+)
+IMPROVEMENT_SCHEMA = pa.schema(
+    [
+        pa.field("budget_by", pa.string()),
+        pa.field("budget", pa.float64()),
+        pa.field("experiment_x", pa.string()),
+        pa.field("experiment_y", pa.string()),
+        pa.field("n_seeds_x", pa.int64()),
+        pa.field("n_seeds_y", pa.int64()),
+        # P(X > Y) + 0.5 P(X = Y) over pairs of seeds; CI null when either has one seed
+        pa.field("probability_of_improvement", pa.float64()),
+        pa.field("ci_low", pa.float64()),
+        pa.field("ci_high", pa.float64()),
+    ]
+)
 
 
-def matched_budgets(summary: pa.Table, experiments: list[str], by: str) -> pa.Table:
-    """One row per (budget, experiment): the newest checkpoint of each seed within the budget,
-    from the seeds trained that far (a run not yet at a budget is no result there: its newest
-    checkpoint is not carried forward)."""
+def seed_scores(summary: pa.Table, experiments: list[str], by: str) -> list[tuple[float, str, list[dict]]]:
+    """``(budget, experiment, picks)`` in budget order: the newest checkpoint row of each seed
+    within the budget, from the seeds trained that far (a run not yet at a budget is no result
+    there: its newest checkpoint is not carried forward). The budgets are the first seed's of
+    the first experiment."""
     column, scale = BUDGETS[by]
     rows = summary.to_pylist()
     per: dict[str, dict[int, list[dict]]] = {}
@@ -49,35 +93,101 @@ def matched_budgets(summary: pa.Table, experiments: list[str], by: str) -> pa.Ta
     for budget in grid:
         for exp in experiments:
             picks = []
-            for seed_rows in per[exp].values():
+            for _, seed_rows in sorted(per[exp].items()):
                 if max(r[column] for r in seed_rows) * scale < budget * (1 - 1e-9):
                     continue  # this seed has not been trained to the budget yet
                 within = [r for r in seed_rows if r[column] * scale <= budget * (1 + 1e-9)]
                 if within:
                     picks.append(max(within, key=lambda r: r[column]))
-            if not picks:
-                continue
-            means = np.array([p["reward_mean"] for p in picks])
-            if len(picks) >= 2:
-                lo, hi = tables.bootstrap_mean_ci(means)
-                basis = f"seeds ({len(picks)})"
-            else:
-                lo, hi = picks[0]["reward_mean_ci_low"], picks[0]["reward_mean_ci_high"]
-                basis = f"episodes ({picks[0]['n_episodes']})"
-            out.append(
-                {
-                    "budget_by": by,
-                    "budget": float(budget),
-                    "experiment": exp,
-                    "checkpoint_steps": ",".join(str(p["checkpoint_step"]) for p in picks),
-                    "reward_mean": float(means.mean()),
-                    "ci_low": lo,
-                    "ci_high": hi,
-                    "n_seeds": len(picks),
-                    "basis": basis,
-                }
-            )
-    return pa.Table.from_pylist(out)
+            if picks:
+                out.append((float(budget), exp, picks))
+    return out
+
+
+def matched_budgets(summary: pa.Table, experiments: list[str], by: str) -> pa.Table:
+    """One row per (budget, experiment) of :func:`seed_scores`: the IQM and the mean over
+    seeds with their 95% stratified bootstrap CIs over seeds (null for one seed), and, as
+    before, ``reward_mean`` with ``ci_low``/``ci_high`` over seeds, or over episodes for one."""
+    out = []
+    for budget, exp, picks in seed_scores(summary, experiments, by):
+        means = np.array([p["reward_mean"] for p in picks])
+        iqm_lo, iqm_hi = stats.stratified_bootstrap_ci(means, stats.iqm)
+        mean_lo, mean_hi = stats.stratified_bootstrap_ci(means, stats.mean)
+        if len(picks) >= 2:
+            lo, hi = tables.bootstrap_mean_ci(means)
+            basis = f"seeds ({len(picks)})"
+        else:
+            lo, hi = picks[0]["reward_mean_ci_low"], picks[0]["reward_mean_ci_high"]
+            basis = f"episodes ({picks[0]['n_episodes']})"
+        out.append(
+            {
+                "budget_by": by,
+                "budget": budget,
+                "experiment": exp,
+                "n_seeds": len(picks),
+                "iqm": stats.iqm(means),
+                "iqm_ci_low": iqm_lo,
+                "iqm_ci_high": iqm_hi,
+                "mean": stats.mean(means),
+                "mean_ci_low": mean_lo,
+                "mean_ci_high": mean_hi,
+                "reward_mean": float(means.mean()),
+                "ci_low": lo,
+                "ci_high": hi,
+                "basis": basis,
+                "seeds": ",".join(str(p["seed"]) for p in picks),
+                "checkpoint_steps": ",".join(str(p["checkpoint_step"]) for p in picks),
+            }
+        )
+    return pa.Table.from_pylist(out, schema=MATCHED_SCHEMA)
+
+
+def improvement(
+    summary: pa.Table, experiments: list[str], kinds: tuple[str, ...] = tuple(BUDGETS)
+) -> pa.Table:
+    """For every budget kind, every matched budget and every ordered pair (X, Y) of
+    experiments that both have seeds there: the probability of improvement of X over Y and its
+    95% bootstrap CI (X's and Y's seeds resampled independently; null when either has one)."""
+    out = []
+    for by in kinds:
+        at: dict[float, dict[str, np.ndarray]] = {}
+        for budget, exp, picks in seed_scores(summary, experiments, by):
+            at.setdefault(budget, {})[exp] = np.array([p["reward_mean"] for p in picks])
+        for budget, scores in at.items():
+            for x in experiments:
+                for y in experiments:
+                    if x == y or x not in scores or y not in scores:
+                        continue
+                    lo, hi = stats.probability_of_improvement_ci(scores[x], scores[y])
+                    out.append(
+                        {
+                            "budget_by": by,
+                            "budget": budget,
+                            "experiment_x": x,
+                            "experiment_y": y,
+                            "n_seeds_x": len(scores[x]),
+                            "n_seeds_y": len(scores[y]),
+                            "probability_of_improvement": stats.probability_of_improvement(
+                                scores[x], scores[y]
+                            ),
+                            "ci_low": lo,
+                            "ci_high": hi,
+                        }
+                    )
+    return pa.Table.from_pylist(out, schema=IMPROVEMENT_SCHEMA)
+
+
+def common_budget(matched: pa.Table, experiments: list[str], at: float | None = None) -> float | None:
+    """The largest budget of ``matched`` that every experiment reached (at most ``at`` when
+    given); None when there is none."""
+    rows = matched.to_pylist()
+    common = [
+        b
+        for b in sorted({r["budget"] for r in rows})
+        if {r["experiment"] for r in rows if r["budget"] == b} >= set(experiments)
+        and (at is None or b <= at * (1 + 1e-9))
+    ]
+    return common[-1] if common else None
 
 
 def against_literature(summary: pa.Table, experiments: list[str]) -> pa.Table:
@@ -119,23 +229,92 @@ def against_literature(summary: pa.Table, experiments: list[str]) -> pa.Table:
     return pa.Table.from_pylist(out)
 
 
-def markdown_matched(table: pa.Table, experiments: list[str], by: str) -> str:
+def _budget_label(b: float, by: str) -> str:
+    return f"{b:.2f}" if by == "hours" else f"{int(b):,}"
+
+
+def _cell(r: dict, stat: str) -> str:
+    if r["n_seeds"] == 1:  # no interval over seeds: the one seed's CI over its episodes
+        episodes = r["basis"].removeprefix("episodes (").removesuffix(")")
+        ci = f"[{r['ci_low']:.1f}, {r['ci_high']:.1f}]"
+        return f"{r['reward_mean']:.1f} (1 seed; {ci} over {episodes} episodes)"
+    shown = {
+        s: f"{'IQM' if s == 'iqm' else 'mean'} {r[s]:.1f} [{r[f'{s}_ci_low']:.1f}, {r[f'{s}_ci_high']:.1f}]"
+        for s in STATS
+    }
+    order = [stat, *(s for s in STATS if s != stat)]
+    return "; ".join(shown[s] for s in order) + f" ({r['n_seeds']} seeds)"
+
+
+def markdown_matched(table: pa.Table, experiments: list[str], by: str, stat: str = "iqm") -> str:
     rows = table.to_pylist()
     budgets = sorted({r["budget"] for r in rows})
-    unit = {"steps": "agent steps", "lives": "training lives", "hours": "training hours"}[by]
-    lines = [f"| {unit} | " + " | ".join(experiments) + " |", "|---" * (len(experiments) + 1) + "|"]
+    lines = [f"| {UNITS[by]} | " + " | ".join(experiments) + " |", "|---" * (len(experiments) + 1) + "|"]
     for b in budgets:
         cells = []
         for exp in experiments:
             r = next((x for x in rows if x["budget"] == b and x["experiment"] == exp), None)
-            cells.append(
-                "-" if r is None else f"{r['reward_mean']:.1f} [{r['ci_low']:.1f}, {r['ci_high']:.1f}]"
-            )
-        label = f"{b:.2f}" if by == "hours" else f"{int(b):,}"
-        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+            cells.append("-" if r is None else _cell(r, stat))
+        lines.append(f"| {_budget_label(b, by)} | " + " | ".join(cells) + " |")
     bases = sorted({f"{r['experiment']}: {r['basis']}" for r in rows})
+    first, second = ("IQM", "mean") if stat == "iqm" else ("mean", "IQM")
     lines.append("")
-    lines.append("Cells: mean evaluation reward [95% bootstrap CI]; the CI is over " + "; ".join(bases) + ".")
+    lines.append(
+        f"Cells: {first} and {second} over seeds of each seed's mean evaluation reward, each [95% "
+        f"stratified bootstrap CI over seeds, {stats.REPS} resamples]; a cell of 1 seed has no CI over "
+        "seeds and shows that seed's mean [95% bootstrap CI over its episodes]. The CIs are over "
+        + "; ".join(bases)
+        + "."
+    )
+    return "\n".join(lines)
+
+
+def _poi_cell(r: dict) -> str:
+    ci = "no CI: 1 seed" if r["ci_low"] is None else f"[{r['ci_low']:.2f}, {r['ci_high']:.2f}]"
+    return f"{r['probability_of_improvement']:.2f} {ci}"
+
+
+def markdown_improvement(table: pa.Table) -> str:
+    rows = table.to_pylist()
+    if not rows:
+        return "No pair of experiments to compare (give two or more in EXPS)."
+    lines = []
+    for by in BUDGETS:
+        mine = [r for r in rows if r["budget_by"] == by]
+        if not mine:
+            continue
+        lines += [
+            f"### by {by}",
+            "",
+            f"| {UNITS[by]} | X | Y | P(X > Y) [95% CI] | seeds X, Y |",
+            "|---|---|---|---|---|",
+        ]
+        for r in mine:
+            lines.append(
+                f"| {_budget_label(r['budget'], by)} | {r['experiment_x']} | {r['experiment_y']} | "
+                f"{_poi_cell(r)} | {r['n_seeds_x']}, {r['n_seeds_y']} |"
+            )
+        lines.append("")
+    lines.append(
+        "P(X > Y): the probability that a seed of X scores above a seed of Y (ties count half), over "
+        "all pairs of seeds (Mann-Whitney U / (m n)); a seed's score is its checkpoint's mean evaluation "
+        f"reward. 95% CI: percentile bootstrap, {stats.REPS} resamples, X's and Y's seeds resampled "
+        "independently; none when either has 1 seed."
+    )
+    return "\n".join(lines)
+
+
+def markdown_improvement_at(table: pa.Table, experiments: list[str], by: str, budget: float) -> str:
+    """The matrix P(row > column) at one budget (what compare prints)."""
+    rows = {
+        (r["experiment_x"], r["experiment_y"]): r
+        for r in table.to_pylist()
+        if r["budget_by"] == by and r["budget"] == budget
+    }
+    lines = ["| P(row > column) | " + " | ".join(experiments) + " |", "|---" * (len(experiments) + 1) + "|"]
+    for x in experiments:
+        cells = ["-" if (x, y) not in rows else _poi_cell(rows[(x, y)]) for y in experiments]
+        lines.append(f"| {x} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
@@ -159,18 +338,58 @@ def write_all(out_dir: Path, name: str, table: pa.Table, markdown: str) -> None:
         tmp.replace(final)
 
 
-def compare(results_root: Path, experiments: list[str], by: str, protocol_id: str) -> str:
-    """Build both tables from the rows of one protocol, write them under RESULTS/compare/,
-    return the markdown."""
+def compare(
+    results_root: Path,
+    experiments: list[str],
+    by: str,
+    protocol_id: str,
+    *,
+    stat: str = "iqm",
+    profile_at: float | None = None,
+    plots_dir: Path | None = None,
+) -> str:
+    """Build the tables from the rows of one protocol, write them under RESULTS/compare/
+    (``by-<by>``, ``improvement`` over every budget kind, ``literature``) and the aggregate
+    and performance-profile plots under ``plots_dir`` (default RESULTS/plots/; the profile at
+    the largest budget every experiment reached, at most ``profile_at``); return the markdown,
+    ``stat`` (iqm or mean) shown first."""
+    from analysis import plots
+
     if by not in BUDGETS:
         raise ValueError(f"BY={by!r}: choose one of {', '.join(BUDGETS)}")
+    if stat not in STATS:
+        raise ValueError(f"STAT={stat!r}: choose one of {', '.join(STATS)}")
     summary = tables.read(results_root, "summary", protocol_id)
     science.refuse_mixed(summary, experiments, results_root)
     matched = matched_budgets(summary, experiments, by)
+    at = common_budget(matched, experiments, profile_at)
+    if at is None and profile_at is not None:  # before anything is written
+        raise LookupError(
+            f"no budget of at most {profile_at:g} {UNITS[by]} that every one of "
+            f"{', '.join(experiments)} reached"
+        )
+    improved = improvement(summary, experiments)
     literature = against_literature(summary, experiments)
-    md_matched = markdown_matched(matched, experiments, by)
+    md_matched = markdown_matched(matched, experiments, by, stat)
     md_lit = markdown_literature(literature)
     out = results_root / "compare"
     write_all(out, f"by-{by}", matched, md_matched)
+    write_all(out, "improvement", improved, markdown_improvement(improved))
     write_all(out, "literature", literature, md_lit)
-    return f"## Mean evaluation reward by {by}\n\n{md_matched}\n\n## Against the literature\n\n{md_lit}"
+    plots_dir = results_root / "plots" if plots_dir is None else plots_dir
+    plots.aggregate_curves(matched, experiments, by, plots_dir)
+    md = f"## Evaluation reward by {by} (IQM and mean over seeds)\n\n{md_matched}"
+    if at is not None:
+        scores = {
+            exp: [p["reward_mean"] for p in picks]
+            for budget, exp, picks in seed_scores(summary, experiments, by)
+            if budget == at
+        }
+        plots.performance_profile_plot(scores, by, at, plots_dir)
+        if len(experiments) >= 2:
+            md += (
+                f"\n\n## Probability of improvement at {_budget_label(at, by)} {UNITS[by]}\n\n"
+                f"{markdown_improvement_at(improved, experiments, by, at)}\n\n"
+                "(every matched budget, of every budget kind: compare/improvement.md)"
+            )
+    return f"{md}\n\n## Against the literature\n\n{md_lit}"

@@ -1,5 +1,6 @@
 """PNG plots from the Parquet tables: learning curves (the paper's Figure 5), comparison
-curves, and Q-values of each action along an episode (its Figure 4)."""
+curves, aggregate curves over seeds and performance profiles (rliable's), and Q-values of each
+action along an episode (its Figure 4)."""
 
 from __future__ import annotations
 
@@ -83,6 +84,87 @@ def comparison_curves(summary: pa.Table, experiments: list[str], by: str, out_di
     ax.legend(fontsize=8)
     out_dir.mkdir(parents=True, exist_ok=True)
     path = out_dir / f"compare-{'-vs-'.join(experiments)}-by-{by}.png"
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+BUDGET_LABELS = {"steps": "agent steps", "lives": "training lives", "hours": "training hours"}
+
+
+def _exps_name(experiments: list[str]) -> str:
+    return "-vs-".join(experiments)  # as comparison_curves names its file
+
+
+def aggregate_curves(matched: pa.Table, experiments: list[str], by: str, out_dir: Path) -> Path:
+    """The IQM over seeds of each experiment against the budget, with its 95% stratified
+    bootstrap CI over seeds (a matched-budget table of analysis.compare; a budget of one seed
+    is a point with no band)."""
+    rows = matched.to_pylist()
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    top = 0.0
+    for exp in experiments:
+        mine = sorted((r for r in rows if r["experiment"] == exp), key=lambda r: r["budget"])
+        if not mine:
+            continue
+        x = np.array([r["budget"] for r in mine])
+        y = np.array([r["iqm"] for r in mine])
+        nan = float("nan")
+        lo = np.array([nan if r["iqm_ci_low"] is None else r["iqm_ci_low"] for r in mine])
+        hi = np.array([nan if r["iqm_ci_high"] is None else r["iqm_ci_high"] for r in mine])
+        seeds = max(r["n_seeds"] for r in mine)
+        (line,) = ax.plot(x, y, marker="o", label=f"{exp} (IQM of up to {seeds} seeds)")
+        ax.fill_between(x, lo, hi, alpha=0.25, color=line.get_color())
+        top = max(top, float(np.nanmax(np.concatenate([y, hi]))))
+    _reference_lines(ax, top)
+    ax.set(
+        xlabel=BUDGET_LABELS[by],
+        ylabel="IQM over seeds of the mean reward",
+        title="aggregate over seeds: IQM with 95% stratified bootstrap CI",
+    )
+    ax.legend(fontsize=8)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    path = out_dir / f"aggregate-{_exps_name(experiments)}-by-{by}.png"
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def profile_name(experiments: list[str], by: str, budget: float) -> str:
+    label = f"{budget:.2f}" if by == "hours" else f"{int(budget)}"
+    return f"profile-{_exps_name(experiments)}-at-{label}-{by}.png"
+
+
+def performance_profile_plot(
+    scores: dict[str, list[float]], by: str, budget: float, out_dir: Path, taus: np.ndarray | None = None
+) -> Path:
+    """rliable's performance profile at one budget: the share of each experiment's seeds
+    whose score (mean reward) is above each threshold, with a 95% bootstrap band over seeds."""
+    from analysis import stats
+
+    everything = np.concatenate([np.asarray(v, dtype=np.float64) for v in scores.values()])
+    if taus is None:
+        low, high = min(0.0, float(everything.min())), float(everything.max())
+        taus = np.linspace(low, high + max(1.0, 0.05 * (high - low)), 201)
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    for exp, v in scores.items():
+        profile, lo, hi = stats.performance_profile(v, taus)
+        (line,) = ax.plot(taus, profile, drawstyle="steps-post", label=f"{exp} ({len(v)} seeds)")
+        if lo is not None:
+            ax.fill_between(taus, lo, hi, step="post", alpha=0.25, color=line.get_color())
+    unit = BUDGET_LABELS[by]
+    at = f"{budget:.2f}" if by == "hours" else f"{int(budget):,}"
+    ax.set(
+        xlabel="threshold tau (mean evaluation reward)",
+        ylabel="share of seeds scoring above tau",
+        title=f"performance profile at {at} {unit} (95% bootstrap band over seeds)",
+        ylim=(-0.02, 1.02),
+    )
+    ax.legend(fontsize=8)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    path = out_dir / profile_name(list(scores), by, budget)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

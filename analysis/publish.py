@@ -201,4 +201,7 @@ def _publish_into(
     for by in plots.X_AXES:
         out.files.append(plots.comparison_curves(summary, experiments, by, out_root / "plots"))
     out.files += sorted((out_root / "compare").glob("*"))
+    from analysis.report import write_report  # the publication's one page: report/index.html
+
+    out.files.append(write_report(out_root, out_root / "runs", experiments))
     return out

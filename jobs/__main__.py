@@ -567,9 +567,12 @@ def main(argv: list[str] | None = None) -> int:
     except SpecError as e:
         print(f"error: {e}", file=sys.stderr)
         return EXIT_USAGE
+    except BrokenPipeError:  # `make status | head`: the reader left; nothing to say
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 1
     except OSError as e:  # a full disk, a vanished folder: one line, status 1 (a bug keeps its traceback)
         where = f": {e.filename}" if e.filename else ""
-        print(f"error: {e.strerror or e}{where} (nothing was submitted after this)", file=sys.stderr)
+        print(f"error: {e.strerror or e}{where}", file=sys.stderr)
         return 1
 
 

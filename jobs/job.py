@@ -26,6 +26,7 @@ import torch
 from pydantic import BaseModel
 
 from dqn_core import checkpoint as ckpt_io
+from dqn_core.metrics import atomic_write_text
 from dqn_core.run_folder import RunBusy, RunFolder
 from dqn_core.trainer import train
 from jobs import follow, ledger
@@ -78,6 +79,7 @@ class TrainingJob:
             # one attempt per run folder; a requeued attempt may find its predecessor still
             # writing its last checkpoint, so it waits a little before giving up
             with run.exclusive(wait_s=LOCK_WAIT_S):
+                _claim_job_json(run, env)
                 # a retry stays in this process, whose time limit runs on: started_s is kept
                 while (outcome := self._attempt(run, started_s, warned, terminated, forward)) == _RETRY:
                     pass
@@ -298,6 +300,29 @@ def _checkpoint_on_sigterm(warned: threading.Event, terminated: threading.Event)
         warned.set()
 
     signal.signal(signal.SIGTERM, on_term)
+
+
+def _claim_job_json(run: RunFolder, env: submitit.JobEnvironment) -> None:
+    """The attempt that holds the run folder's lock is the one ``job.json`` names: two submits
+    of one run at the same instant both wrote it, and the one that loses the lock exits, so
+    status and cancel must know the winner (they knew whichever submit wrote last)."""
+    if not env.activated() or env.cluster not in ("local", "slurm"):
+        return
+    try:
+        info = json.loads(run.job_path.read_text())
+    except (OSError, ValueError):
+        info = None
+    job_id = str(env.job_id)
+    if isinstance(info, dict) and str(info.get("job_id")) == job_id:
+        return
+    claimed: dict[str, Any] = {"cluster": env.cluster, "job_id": job_id, "logs": str(env.paths.stdout)}
+    if env.cluster == "local":  # a local job's id is its controller's PID
+        from jobs.status import process_start_ticks
+
+        claimed["start_ticks"] = process_start_ticks(int(job_id)) if job_id.isdigit() else None
+    log.warning("job.json named job %s; this attempt (job %s) holds the run: it names this one now",
+                (info or {}).get("job_id"), job_id)  # fmt: skip
+    atomic_write_text(run.job_path, json.dumps(claimed) + "\n")
 
 
 def _near_time_limit(spec: ExperimentSpec, elapsed_s: float) -> bool:

@@ -14,8 +14,8 @@ fi
 if ! command -v slurmctld >/dev/null || ! command -v munged >/dev/null; then
   echo "slurm-up: installing slurm-wlm and munge"
   export DEBIAN_FRONTEND=noninteractive
-  apt-get update -qq
-  apt-get install -y -qq slurm-wlm munge >/dev/null
+  apt-get -o DPkg::Lock::Timeout=600 update -qq
+  apt-get -o DPkg::Lock::Timeout=600 install -y -qq slurm-wlm munge >/dev/null
 fi
 
 host=$(hostname -s)

@@ -218,6 +218,9 @@ def test_publish_gathers_a_results_root_that_re_evaluates_from_its_own_weights(r
     assert any(n.startswith("q-values-smoke-ram-seed-0-step-") for n in pngs)
     (video,) = (out / "videos").glob("best-smoke-ram-seed-0-step-*.mp4")
     assert b"avc1" in video.read_bytes() and video in done.files
+    page = out / "report" / "index.html"  # the one page (tests/test_report.py opens such pages)
+    assert page in done.files and f'src="../videos/{video.name}"' in page.read_text()
+    assert "published weights" in page.read_text()
     # the newest evaluated weights, byte for byte the ones the summary rows name
     exported = ck.verify(out / "runs" / "smoke-ram" / "seed-0" / "checkpoints" / "step-0000003000")
     assert set(exported.manifest["files"]) == {"model.pt", "state.json"}

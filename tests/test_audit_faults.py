@@ -259,3 +259,39 @@ def test_status_shows_why_a_slurm_job_is_pending(tmp_path):
     assert out.returncode == 0, out.stderr
     assert "pending" in out.stdout and "the scheduler says PartitionConfig" in out.stdout, out.stdout
     assert "make cancel" in out.stdout
+
+
+def test_two_submits_at_once_job_json_names_the_attempt_that_holds_the_run(tmp_path):
+    """Item 4: two `make submit` of one run at the same instant were both submitted, and
+    job.json named whichever submit wrote last, so status said `stopped` and cancel "no live
+    job" while the other trained. The attempt holding the lock claims job.json."""
+    runs = tmp_path / "runs"
+    run = runs / "smoke-ram" / "seed-0"
+    long = SHORT.replace("total_steps=600", "total_steps=200000")
+    long = long.replace("until_steps=600", "until_steps=200000")
+    argv = [sys.executable, "-m", "jobs", "submit", "--exp", "smoke-ram", "--runs", str(runs),
+            "--cluster", "local", "--overrides", long]  # fmt: skip
+    procs = [
+        subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        for _ in "ab"
+    ]
+    outs = [p.communicate(timeout=120) for p in procs]
+    submitted = [o for o, _ in outs if "submitted smoke-ram seed 0" in o]
+    assert submitted, outs
+
+    def winner() -> str | None:
+        starts = [r for r in ledger(run) if r["event"] == "start"]
+        return str(starts[0]["job_id"]) if starts else None
+
+    wait_for(lambda: winner() is not None and progress_step(run) > 0, 120, "an attempt training")
+    wait_for(lambda: json.loads((run / "job.json").read_text())["job_id"] == winner(), 30, "job.json claimed")
+    status = jobs_cli("status", "--runs", str(runs)).stdout
+    assert " running " in status, status
+    cancelled = jobs_cli("cancel", "--runs", str(runs), "--exp", "smoke-ram", "--seed", "0").stdout
+    assert f"cancelled job {winner()}" in cancelled, cancelled
+    import time
+
+    time.sleep(5)  # the other submit's attempt, waiting for the lock, takes the run once it is free
+    jobs_cli("cancel", "--runs", str(runs), "--exp", "smoke-ram", "--seed", "0")
+    stopped = lambda: " running " not in jobs_cli("status", "--runs", str(runs)).stdout  # noqa: E731
+    wait_for(stopped, 150, "the run stopped")

@@ -5,6 +5,7 @@ import json
 import os
 import shutil
 import subprocess
+from pathlib import Path
 
 import pytest
 
@@ -235,3 +236,54 @@ def test_a_warning_while_the_attempt_starts_does_not_kill_it(tmp_path):
     subprocess.run(["scancel", "--signal=USR2", jid], check=True)  # Python is still importing
     # killed, the job would leave the queue with no ledger end at all
     wait_for(lambda: ends(run)[-1:] == ["finished"], 300, "the run to finish")
+
+
+def test_evaluation_follows_training_in_jobs_of_its_own_and_redoes_a_killed_one(tmp_path):
+    """Issue 22: a run with 3 checkpoints ends with 3 evaluated summaries and nobody ran make
+    analyze; each evaluation is a SLURM job of its own (CPU only), and one killed with kill -9
+    while it plays a checkpoint's games leaves no table of it, which a later one then writes."""
+    import glob
+    import signal
+    import time
+
+    import pyarrow.parquet as pq
+
+    runs, results = tmp_path / "runs", tmp_path / "results"
+    run = runs / "smoke-ram" / "seed-0"
+    overrides = (
+        "resources.cpus=1 evaluation.resources.cpus=1 evaluation.resources.mem_gb=2 "
+        "evaluation.episodes=40 evaluation.max_episode_steps=3000"
+    )
+    out = make(
+        "submit", "EXP=smoke-ram", "CLUSTER=slurm", f"RUNS={runs}", f"RESULTS={results}",
+        "EVAL_FOLLOW=1", f"OVERRIDES={overrides}", timeout=600,
+    )  # fmt: skip
+    assert out.returncode == 0 and "evaluation: each checkpoint" in out.stdout, out.stdout + out.stderr
+    part = results / "summary" / "experiment=smoke-ram" / "seed=0"
+
+    def playing_first() -> list[int]:  # an evaluation playing step 1000's games, no table yet
+        logs = glob.glob(str(run / "logs" / "evaluation" / "*" / "*_log.err"))
+        if not any("step 1000 (1/" in Path(p).read_text(errors="replace") for p in logs):
+            return []
+        if list(part.glob("ckpt-0000001000-*.parquet")):
+            return []
+        pattern = "analysis follow --exp smoke-ram"
+        found = subprocess.run(["pgrep", "-f", pattern], capture_output=True, text=True)
+        return [int(p) for p in found.stdout.split()] if found.returncode == 0 else []
+
+    wait_for(lambda: bool(playing_first()), 300, "an evaluation playing the first checkpoint")
+    for pid in playing_first():
+        os.kill(pid, signal.SIGKILL)
+    time.sleep(1)
+    assert not list(part.glob("ckpt-0000001000-*.parquet"))  # no partial table of it
+    wait_for(lambda: ends(run)[-1:] == ["finished"], 400, "the training run to finish")
+    wait_for(lambda: len(list(part.glob("ckpt-*.parquet"))) == 3, 300, "3 evaluated summaries")
+    steps = sorted(int(p.name.split("-")[1]) for p in part.glob("ckpt-*.parquet"))
+    assert steps == [1000, 2000, 3000]
+    for p in (results / "episodes").rglob("ckpt-*.parquet"):
+        assert pq.read_table(p).num_rows == 40  # whole tables only
+    assert not list(results.rglob(".tmp-*"))
+    eval_jobs = {Path(p).name for p in glob.glob(str(run / "logs" / "evaluation" / "*")) if Path(p).is_dir()}
+    assert len(eval_jobs) >= 3 and job_id(run) not in eval_jobs  # jobs of their own
+    status = make("status", f"RUNS={runs}").stdout
+    assert "@3000" in status and "waiting" not in status, status

@@ -1,0 +1,567 @@
+"""One static page of a results root: ``RESULTS/report/index.html``.
+
+It opens from disk with no server and no network: the style is inline, there is no script, and
+every image and video is a relative link to a file under RESULTS (``../plots/...``,
+``../videos/...``). Per sweep (the experiments whose run folders' ``variant.json`` name the
+same sweep; every other experiment under "Experiments") it shows the matched-budget tables and
+the improvement table, read from ``RESULTS/compare/*.parquet``, and per experiment the status
+of its runs (from the run folders, when they are given), its evaluated checkpoints, its
+learning curves, its Q-value plots and each run's best-episode video. Every table cell carries
+its raw value (``data-column``, ``data-value``; ``data-null`` for a null) beside the number as
+shown, so a reader (or a test) can check the page against the Parquet.
+"""
+
+from __future__ import annotations
+
+import html
+import math
+import os
+import re
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from urllib.parse import quote
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from analysis import tables
+
+REPORT_DIR = "report"
+PAGE = "index.html"
+OTHERS = "Experiments"  # the group of the experiments that belong to no sweep
+TITLES = {"literature": "Against the literature (final and best checkpoints; best selected after the fact)"}
+UNITS = {"steps": "agent steps", "lives": "training lives", "hours": "training hours"}
+PUBLISHED_WEIGHTS = "published weights"
+DEFAULT_TITLE = "DQN on Atari Breakout: results"
+PUBLICATION_MARKER = ".publication.json"  # analysis.publish.MARKER (publish imports this module)
+# what a run folder holds once it has been submitted; a published run has none of them
+_SUBMITTED = ("job.json", "attempts.jsonl", "progress.json")
+
+CSS = """
+body{font-family:system-ui,-apple-system,"Segoe UI",Roboto,sans-serif;margin:0 auto;max-width:1400px;
+padding:1em 2em;color:#1b1f24;background:#fff;line-height:1.4}
+h1{font-size:1.6em;margin-bottom:.2em}h2{border-bottom:2px solid #d0d7de;padding-bottom:.2em;margin-top:2em}
+h3{margin-top:1.6em}h4{margin:1em 0 .4em}
+nav ul{columns:3;list-style:none;padding-left:0}nav a{text-decoration:none}
+.meta,.note{color:#57606a;font-size:.9em}
+table.data{border-collapse:collapse;font-size:.85em;margin:.4em 0 1em;font-variant-numeric:tabular-nums}
+table.data th,table.data td{border:1px solid #d0d7de;padding:.2em .5em;text-align:right;white-space:nowrap}
+table.data th{background:#f6f8fa}.ci{color:#57606a}
+details{margin:0 0 1em}summary{cursor:pointer;color:#57606a;font-size:.85em}
+table.data td.text{text-align:left}
+table.data td.state-finished,table.data td.state-published{color:#1a7f37}
+table.data td.state-failed,table.data td.state-lost,table.data td.state-unreadable{color:#cf222e}
+.gallery{display:flex;flex-wrap:wrap;gap:1em;align-items:flex-start}
+figure{margin:0;max-width:460px}figure img{max-width:100%;height:auto;border:1px solid #d0d7de}
+figure video{width:320px;max-width:100%;background:#000}
+figcaption{font-size:.8em;color:#57606a;word-break:break-all}
+section.experiment{border-left:3px solid #d0d7de;padding-left:1em;margin-left:.2em}
+"""
+
+
+@dataclass
+class _Media:
+    """What RESULTS holds of one experiment, as paths relative to RESULTS."""
+
+    curves: list[str] = field(default_factory=list)
+    q_values: list[str] = field(default_factory=list)
+    videos: list[str] = field(default_factory=list)  # one per seed: its best episode
+
+
+def write_report(
+    results_root: Path,
+    runs_root: Path | None,
+    experiments: list[str] | None,
+    title: str = DEFAULT_TITLE,
+) -> Path:
+    """Write ``RESULTS/report/index.html`` (whole, by a rename) and return its path.
+
+    ``experiments`` empty or None: every experiment in RESULTS/summary. Raises LookupError (a
+    user's mistake; nothing written) when the summary holds none, or not one of them."""
+    results_root = Path(results_root)
+    summary = tables.read(results_root, "summary")
+    known = sorted(set(summary["experiment"].to_pylist())) if summary.num_rows else []
+    if not known:
+        raise LookupError(f"no evaluated checkpoints under {results_root}/summary (run make analyze first)")
+    experiments = list(dict.fromkeys(experiments or known))
+    missing = [e for e in experiments if e not in known]
+    if missing:
+        raise LookupError(
+            f"not in {results_root}/summary: {', '.join(missing)}; evaluated there: {', '.join(known)}"
+        )
+    compare = _compare_tables(results_root / "compare")
+    groups = _groups(runs_root, experiments)
+    body = [
+        f"<h1>{_e(title)}</h1>",
+        _meta(runs_root, summary, experiments),
+        _nav(groups),
+    ]
+    shown: dict[str, set[int]] = {}
+    for group, members in groups.items():
+        body.append(_group_section(group, members, compare, shown, summary, results_root, runs_root))
+    body.append(_across_section(results_root, compare, shown, experiments))
+    page = (
+        '<!DOCTYPE html>\n<html lang="en">\n<head>\n<meta charset="utf-8">\n'
+        '<meta name="viewport" content="width=device-width, initial-scale=1">\n'
+        f"<title>{_e(title)}</title>\n<style>{CSS}</style>\n</head>\n<body>\n"
+        + "\n".join(body)
+        + "\n</body>\n</html>\n"
+    )
+    out = results_root / REPORT_DIR / PAGE
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(f".tmp-{os.getpid()}-{PAGE}")
+    tmp.write_text(page, encoding="utf-8")
+    tmp.replace(out)
+    return out
+
+
+# ----------------------------------------------------------------------------- what is read
+
+
+def _compare_tables(folder: Path) -> dict[str, pa.Table]:
+    """Every ``RESULTS/compare/*.parquet`` that reads, by its name (``by-lives``, ``improvement``)."""
+    out = {}
+    for path in sorted(folder.glob("*.parquet")) if folder.is_dir() else []:
+        if path.name.startswith((".", "_")):
+            continue
+        try:
+            out[path.stem] = pq.read_table(path)
+        except (OSError, pa.ArrowException):  # torn or not Parquet: left out, the rest shown
+            continue
+    return out
+
+
+def _groups(runs_root: Path | None, experiments: list[str]) -> dict[str, list[str]]:
+    """sweep -> its experiments (in the given order), from the run folders' ``variant.json``;
+    the rest under :data:`OTHERS`, last."""
+    from dqn_core.run_folder import find_runs
+    from jobs.sweep import read_record
+
+    sweep_of: dict[str, str] = {}
+    if runs_root is not None:
+        for exp in experiments:
+            for run in find_runs(runs_root, exp):
+                name = (read_record(run) or {}).get("sweep")
+                if isinstance(name, str) and name:
+                    sweep_of[exp] = name
+                    break
+    out: dict[str, list[str]] = {}
+    for name in sorted(set(sweep_of.values())):
+        out[f"Sweep {name}"] = [e for e in experiments if sweep_of.get(e) == name]
+    rest = [e for e in experiments if e not in sweep_of]
+    if rest:
+        out[OTHERS] = rest
+    return out
+
+
+def _media(results_root: Path, exp: str) -> _Media:
+    media = _Media()
+    plots = results_root / "plots"
+    names = sorted(p.name for p in plots.glob("*.png")) if plots.is_dir() else []
+    x = re.escape(exp)
+    media.curves = [f"plots/{n}" for n in names if re.fullmatch(rf"learning-curve-{x}-by-[a-z]+\.png", n)]
+    media.q_values = [f"plots/{n}" for n in names if re.fullmatch(rf"q-values-{x}-seed-\d+-step-\d+\.png", n)]
+    # each run's best episode: publish's videos/best-<exp>-seed-<n>-step-<s>-reward-<r>.mp4, or
+    # make videos' videos/<exp>/seed-<n>/step-<s>-best-episode-<e>-reward-<r>.mp4 (the best of them)
+    best: dict[int, tuple[float, int, str]] = {}
+    videos = results_root / "videos"
+    found = []
+    for p in sorted(videos.glob("*.mp4")) if videos.is_dir() else []:
+        m = re.fullmatch(rf"best-{x}-seed-(\d+)-step-(\d+)-reward-(-?\d+)\.mp4", p.name)
+        if m:
+            found.append((int(m[1]), float(m[3]), int(m[2]), f"videos/{p.name}"))
+    for p in sorted((videos / exp).glob("seed-*/*.mp4")) if (videos / exp).is_dir() else []:
+        m = re.fullmatch(r"step-(\d+)-best-episode-\d+-reward-(-?\d+)\.mp4", p.name)
+        s = re.fullmatch(r"seed-(\d+)", p.parent.name)
+        if m and s:
+            found.append((int(s[1]), float(m[2]), int(m[1]), f"videos/{exp}/{p.parent.name}/{p.name}"))
+    for seed, reward, step, rel in found:
+        if seed not in best or (reward, step) > best[seed][:2]:
+            best[seed] = (reward, step, rel)
+    media.videos = [best[s][2] for s in sorted(best)]
+    return media
+
+
+# ----------------------------------------------------------------------------- HTML pieces
+
+
+def _e(text: object) -> str:
+    return html.escape(str(text), quote=True)
+
+
+def _href(rel: str) -> str:
+    """A file under RESULTS as seen from RESULTS/report/index.html, URL-quoted, HTML-escaped."""
+    return _e("../" + "/".join(quote(part) for part in rel.split("/")))
+
+
+def _anchor(text: str) -> str:
+    return "s-" + re.sub(r"[^A-Za-z0-9_.-]", "_", text)
+
+
+def _shown(value: object, column: str) -> str:
+    """The fixed format of a cell: floats with 2 decimals (a whole budget as an integer),
+    integers with thousands separators."""
+    if value is None:
+        return "–"
+    if isinstance(value, bool):
+        return "yes" if value else "no"
+    if isinstance(value, int):
+        return f"{value:,}"
+    if isinstance(value, float):
+        if column == "budget" and math.isfinite(value) and value.is_integer():
+            return f"{int(value):,}"
+        return f"{value:,.2f}"
+    return str(value)
+
+
+def _raw(value: object) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, float):
+        return repr(value)  # the shortest text that reads back as the same float
+    if isinstance(value, bytes):
+        return value.hex()
+    return str(value)
+
+
+def _cell(i: int, column: str, value: object) -> str:
+    """The attributes that tie a shown number to row ``i``, ``column`` of its table."""
+    attrs = (
+        f' data-row="{i}" data-column="{_e(column)}" data-value="{_e("" if value is None else _raw(value))}"'
+    )
+    return attrs + (' data-null="true"' if value is None else "")
+
+
+def _table(
+    name: str, table: pa.Table, rows: list[int] | None = None, css: dict[str, str] | None = None
+) -> str:
+    """``table`` (the rows of index ``rows``; None: all) as an HTML table: ``data-table`` names
+    it; each cell has ``data-row`` (the row's index in the table as read), ``data-column`` and
+    ``data-value`` (its raw value; ``data-null`` where null)."""
+    columns = table.column_names
+    data = table.to_pylist()
+    picked = range(len(data)) if rows is None else rows
+    head = "".join(f"<th>{_e(c)}</th>" for c in columns)
+    lines = [f'<table class="data" data-table="{_e(name)}">', f"<thead><tr>{head}</tr></thead>", "<tbody>"]
+    for i in picked:
+        cells = []
+        for c in columns:
+            v = data[i][c]
+            klass = "text" if isinstance(v, str) else ""
+            if css and c in css:
+                klass += f" {css[c]}{_e(re.sub(r'[^a-z]+', '-', str(v).lower()).split('-')[0])}"
+            attrs = f' class="{klass.strip()}"' if klass.strip() else ""
+            cells.append(f"<td{attrs}{_cell(i, c, v)}>{_e(_shown(v, c))}</td>")
+        lines.append("<tr>" + "".join(cells) + "</tr>")
+    lines.append("</tbody></table>")
+    return "\n".join(lines)
+
+
+def _budget_order(name: str) -> tuple[int, str]:
+    order = ["by-lives", "by-steps", "by-hours"]
+    return (order.index(name) if name in order else len(order), name)
+
+
+def _matched(name: str, table: pa.Table, rows: list[int], experiments: list[str], by: str) -> str:
+    """A matched-budget table as ``make compare`` prints it: a row per budget, a column per
+    experiment; a cell holds the IQM over seeds [95% CI] where the table has it and the mean
+    [95% CI], one decimal, every number tied to its Parquet row and column."""
+    data = table.to_pylist()
+    wanted = [i for i in rows if {"budget", "experiment", "reward_mean"} <= data[i].keys()]
+    shown_exps = [e for e in experiments if any(data[i]["experiment"] == e for i in wanted)]
+    head = f"<th>{_e(UNITS.get(by, by))}</th>" + "".join(f"<th>{_e(e)}</th>" for e in shown_exps)
+    lines = [f'<table class="data" data-table="{_e(name)}">', f"<thead><tr>{head}</tr></thead>", "<tbody>"]
+    for budget in sorted({data[i]["budget"] for i in wanted}):
+        at = {data[i]["experiment"]: i for i in wanted if data[i]["budget"] == budget}
+        first = min(at.values())
+        label = _budget_text(budget, by)
+        cells = [f"<th{_cell(first, 'budget', budget)}>{_e(label)}</th>"]
+        for exp in shown_exps:
+            if exp not in at:
+                cells.append("<td>-</td>")
+                continue
+            i, r = at[exp], data[at[exp]]
+            parts = []
+            if r.get("iqm") is not None and r.get("n_seeds", 1) >= 2:
+                parts.append("IQM " + _with_ci(i, r, "iqm", "iqm_ci_low", "iqm_ci_high"))
+            mean = _with_ci(i, r, "reward_mean", "ci_low", "ci_high")
+            parts.append(f"mean {mean}" if parts else mean)
+            seeds = r.get("n_seeds")
+            note = (
+                ""
+                if seeds is None
+                else f' <span class="ci">({_e(seeds)} seed{"s" if seeds != 1 else ""})</span>'
+            )
+            cells.append(f"<td>{'; '.join(parts)}{note}</td>")
+        lines.append("<tr>" + "".join(cells) + "</tr>")
+    lines.append("</tbody></table>")
+    bases = sorted({f"{data[i]['experiment']}: {data[i]['basis']}" for i in wanted if data[i].get("basis")})
+    if bases:
+        lines.append(
+            '<p class="note">Cells: each seed&#x27;s mean evaluation reward, its IQM and mean over seeds '
+            f"[95% bootstrap CI]; the CI of the mean is over {_e('; '.join(bases))}.</p>"
+        )
+    return "\n".join(lines)
+
+
+def _with_ci(i: int, r: dict, value: str, low: str, high: str) -> str:
+    """``12.3 [10.1, 14.0]``, each number a span tied to row ``i`` (no brackets without a CI)."""
+    text = f"<span{_cell(i, value, r[value])}>{_e(_one(r[value]))}</span>"
+    if r.get(low) is not None and r.get(high) is not None:
+        text += (
+            f' <span class="ci">[<span{_cell(i, low, r[low])}>{_e(_one(r[low]))}</span>, '
+            f"<span{_cell(i, high, r[high])}>{_e(_one(r[high]))}</span>]</span>"
+        )
+    return text
+
+
+def _improvement(name: str, table: pa.Table, rows: list[int], experiments: list[str]) -> str:
+    """The probability of improvement of each row's experiment over each column's, at the
+    largest budget of each budget kind where the rows have pairs (every row: below)."""
+    data = table.to_pylist()
+    need = {"budget_by", "budget", "experiment_x", "experiment_y", "probability_of_improvement"}
+    wanted = [i for i in rows if need <= data[i].keys()]
+    out = []
+    for by in sorted({data[i]["budget_by"] for i in wanted}, key=lambda b: _budget_order(f"by-{b}")):
+        mine = [i for i in wanted if data[i]["budget_by"] == by]
+        top = max(data[i]["budget"] for i in mine)
+        at = {(data[i]["experiment_x"], data[i]["experiment_y"]): i for i in mine if data[i]["budget"] == top}
+        exps = [e for e in experiments if any(e in pair for pair in at)]
+        label = _budget_text(top, by)
+        out.append(f'<p class="note">P(row &gt; column) at {_e(label)} {_e(UNITS.get(by, by))}:</p>')
+        head = "<th>X \\ Y</th>" + "".join(f"<th>{_e(e)}</th>" for e in exps)
+        lines = [
+            f'<table class="data" data-table="{_e(name)}">',
+            f"<thead><tr>{head}</tr></thead>",
+            "<tbody>",
+        ]
+        for x in exps:
+            cells = [f'<th class="text">{_e(x)}</th>']
+            for y in exps:
+                i = at.get((x, y))
+                cells.append(
+                    "<td>-</td>"
+                    if i is None
+                    else f"<td>{_with_ci(i, data[i], 'probability_of_improvement', 'ci_low', 'ci_high')}</td>"
+                )
+            lines.append("<tr>" + "".join(cells) + "</tr>")
+        lines.append("</tbody></table>")
+        out += lines
+    return "\n".join(out)
+
+
+def _budget_text(budget: float, by: str) -> str:
+    """A budget as make compare labels it: hours with 2 decimals, steps and lives whole."""
+    return f"{budget:,.2f}" if by == "hours" else f"{int(budget):,}"
+
+
+def _one(value: object) -> str:
+    return "–" if value is None else f"{value:,.2f}" if abs(value) <= 1 else f"{value:,.1f}"
+
+
+# the columns that name a row's experiments: a row belongs to a section when all of them do
+KEYS = (("experiment",), ("variant",), ("experiment_x", "experiment_y"))
+
+
+def _rows_of(table: pa.Table, experiments: list[str]) -> list[int] | None:
+    """The rows of ``experiments`` (by an ``experiment`` or ``variant`` column, or both of an
+    improvement table's ``experiment_x`` and ``experiment_y``); None when the table has none
+    of these (it is no experiment's: shown whole, across experiments)."""
+    for keys in KEYS:
+        if set(keys) <= set(table.column_names):
+            columns = [table[k].to_pylist() for k in keys]
+            return [i for i, vs in enumerate(zip(*columns, strict=True)) if all(v in experiments for v in vs)]
+    return None
+
+
+def _meta(runs_root: Path | None, summary: pa.Table, experiments: list[str]) -> str:
+    """When, what from, under which protocol; no absolute paths (a publication is built aside
+    and renamed, and a page is read on other machines)."""
+    protocols: dict[str, set[int]] = {}
+    for r in summary.select(["protocol_id", "n_episodes"]).to_pylist():
+        protocols.setdefault(r["protocol_id"], set()).add(r["n_episodes"])
+    shown = "; ".join(
+        f"{pid} ({', '.join(str(n) for n in sorted(ns))} episodes per checkpoint)"
+        for pid, ns in sorted(protocols.items())
+    )
+    runs = "no run folders given (no run status)" if runs_root is None else "run status from the run folders"
+    when = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
+    return (
+        f'<p class="meta">Written {_e(when)}: {len(experiments)} experiments; {_e(runs)}. '
+        f"Evaluation protocol: {_e(shown)}. Tables from RESULTS/compare/*.parquet, figures from "
+        "RESULTS/plots, videos from RESULTS/videos.</p>"
+    )
+
+
+def _nav(groups: dict[str, list[str]]) -> str:
+    items = []
+    for group, members in groups.items():
+        items.append(f'<li><a href="#{_e(_anchor(group))}"><b>{_e(group)}</b></a></li>')
+        items += [f'<li>&nbsp;&nbsp;<a href="#{_e(_anchor("exp-" + m))}">{_e(m)}</a></li>' for m in members]
+    items.append(f'<li><a href="#{_anchor("across")}"><b>Across experiments</b></a></li>')
+    return "<nav><ul>" + "".join(items) + "</ul></nav>"
+
+
+def _group_section(
+    group: str,
+    members: list[str],
+    compare: dict[str, pa.Table],
+    shown: dict[str, set[int]],
+    summary: pa.Table,
+    results_root: Path,
+    runs_root: Path | None,
+) -> str:
+    """A sweep's (or the other experiments') tables, then each experiment; the rows of each
+    compare table put here are added to ``shown``."""
+    out = [f'<section class="group" id="{_e(_anchor(group))}">', f"<h2>{_e(group)}</h2>"]
+    keyed = {n: rows for n, t in compare.items() if (rows := _rows_of(t, members))}
+    for name, rows in keyed.items():
+        shown.setdefault(name, set()).update(rows)
+    for name in sorted((n for n in keyed if n.startswith("by-")), key=_budget_order):
+        by = name.removeprefix("by-")
+        out.append(f"<h4>Evaluation reward at matched budgets (by {_e(by)})</h4>")
+        out.append(_matched(name, compare[name], keyed[name], members, by))
+        out.append(_details(name, compare[name], keyed[name]))
+    if not any(n.startswith("by-") for n in compare):
+        out.append(
+            '<p class="note">No matched-budget tables (RESULTS/compare/by-*.parquet): run make compare.</p>'
+        )
+    if "improvement" in keyed:
+        out.append("<h4>Probability of improvement</h4>")
+        out.append(_improvement("improvement", compare["improvement"], keyed["improvement"], members))
+        out.append(_details("improvement", compare["improvement"], keyed["improvement"]))
+    for name in sorted(n for n in keyed if not n.startswith("by-") and n != "improvement"):
+        out.append(f"<h4>{_e(name)}</h4>")
+        out.append(_table(name, compare[name], keyed[name]))
+    for exp in members:
+        out.append(_experiment_section(exp, summary, results_root, runs_root))
+    out.append("</section>")
+    return "\n".join(out)
+
+
+def _details(name: str, table: pa.Table, rows: list[int]) -> str:
+    return (
+        f"<details><summary>every column of compare/{_e(name)}.parquet ({len(rows)} rows)</summary>\n"
+        + _table(name, table, rows)
+        + "\n</details>"
+    )
+
+
+def _experiment_section(exp: str, summary: pa.Table, results_root: Path, runs_root: Path | None) -> str:
+    out = [f'<section class="experiment" id="{_e(_anchor("exp-" + exp))}">', f"<h3>{_e(exp)}</h3>"]
+    out.append("<h4>Runs</h4>")
+    out.append(_status(exp, runs_root))
+    out.append("<h4>Evaluated checkpoints (newest of each seed)</h4>")
+    out.append(_evaluated(exp, summary))
+    media = _media(results_root, exp)
+    if media.curves or media.q_values:
+        out.append("<h4>Learning curves and Q-values</h4>")
+        out.append(_gallery([*media.curves, *media.q_values]))
+    else:
+        out.append('<p class="note">No plots in RESULTS/plots for this experiment.</p>')
+    if media.videos:
+        out.append("<h4>Best episode of each run</h4>")
+        out.append(_videos(media.videos))
+    else:
+        out.append('<p class="note">No videos in RESULTS/videos for this experiment (make videos).</p>')
+    out.append("</section>")
+    return "\n".join(out)
+
+
+def _status(exp: str, runs_root: Path | None) -> str:
+    if runs_root is None:
+        return '<p class="note">Run folders not given (RUNS): no training status.</p>'
+    from dqn_core.run_folder import find_runs
+    from jobs.status import run_status, squeue_snapshot
+
+    runs = find_runs(runs_root, exp)
+    if not runs:
+        return f'<p class="note">No run folders of {_e(exp)} under RUNS.</p>'
+    rows, errors = [], []
+    with squeue_snapshot():
+        for run in runs:
+            s = run_status(run)
+            if s is None:
+                continue
+            published = not any((run.root / name).exists() for name in _SUBMITTED)
+            state = PUBLISHED_WEIGHTS if published and s.state != "unreadable" else s.state
+            row = {"seed": s.seed, "state": state, "total_steps": s.total_steps}
+            if published:  # weights exported by make publish: no training or evaluation record
+                row["exported_checkpoint"] = s.newest_checkpoint
+            else:
+                row |= {
+                    "step": s.step,
+                    "newest_checkpoint": s.newest_checkpoint,
+                    "attempts": s.attempts,
+                    "job": s.job_id,
+                    "eval_mean": s.eval_mean,
+                    "eval_step": s.eval_step,
+                }
+            rows.append(row)
+            if s.error:
+                errors.append(f"seed {s.seed}: {s.state}: {s.error}")
+    columns = list(dict.fromkeys(k for r in rows for k in r))  # published and trained runs may mix
+    table = pa.Table.from_pylist([{k: r.get(k) for k in columns} for r in rows]) if rows else None
+    out = [_table(f"status-{exp}", table, css={"state": "state-"})] if table is not None else []
+    out += [f'<p class="note">{_e(line)}</p>' for line in errors]
+    return "\n".join(out) or '<p class="note">No readable run folders.</p>'
+
+
+def _evaluated(exp: str, summary: pa.Table) -> str:
+    rows = [r for r in summary.to_pylist() if r["experiment"] == exp]
+    newest: dict[tuple[int, str], dict] = {}
+    count: dict[tuple[int, str], int] = {}
+    for r in rows:
+        key = (r["seed"], r["protocol_id"])
+        count[key] = count.get(key, 0) + 1
+        if key not in newest or r["checkpoint_step"] > newest[key]["checkpoint_step"]:
+            newest[key] = r
+    cols = ["seed", "protocol_id", "checkpoint_step", "training_lives", "n_episodes", "reward_mean",
+            "reward_mean_ci_low", "reward_mean_ci_high", "reward_iqm", "human_normalized_mean"]  # fmt: skip
+    picked = [{"seed": k[0], "evaluated_checkpoints": count[k]} | {c: newest[k][c] for c in cols[1:]}
+              for k in sorted(newest)]  # fmt: skip
+    return _table(f"evaluated-{exp}", pa.Table.from_pylist(picked))
+
+
+def _gallery(paths: list[str]) -> str:
+    figures = [
+        f'<figure><a href="{_href(p)}"><img src="{_href(p)}" alt="{_e(Path(p).name)}"></a>'
+        f"<figcaption>{_e(Path(p).name)}</figcaption></figure>"
+        for p in paths
+    ]
+    return '<div class="gallery">' + "".join(figures) + "</div>"
+
+
+def _videos(paths: list[str]) -> str:
+    items = [
+        f'<figure><video controls muted preload="auto" playsinline src="{_href(p)}"></video>'
+        f"<figcaption>{_e(Path(p).name)}</figcaption></figure>"
+        for p in paths
+    ]
+    return '<div class="gallery">' + "".join(items) + "</div>"
+
+
+def _across_section(
+    results_root: Path, compare: dict[str, pa.Table], shown: dict[str, set[int]], experiments: list[str]
+) -> str:
+    """The tables that are no one experiment's (against the literature, ...), the rows of the
+    report's experiments that no section showed (an improvement across two sweeps), and every
+    plot that is not one experiment's curves or Q-values (comparisons, aggregates, profiles)."""
+    out = [f'<section class="group" id="{_anchor("across")}">', "<h2>Across experiments</h2>"]
+    for name, table in compare.items():
+        rows = _rows_of(table, experiments)
+        if rows is None:  # keyed by no experiment: shown whole
+            out.append(f"<h4>{_e(TITLES.get(name, name))}</h4>")
+            out.append(_table(name, table))
+        elif left := [i for i in rows if i not in shown.get(name, set())]:
+            out.append(f"<h4>{_e(name)} (across sweeps)</h4>")
+            out.append(_details(name, table, left))
+    plots = results_root / "plots"
+    names = sorted(p.name for p in plots.glob("*.png")) if plots.is_dir() else []
+    others = [f"plots/{n}" for n in names if not n.startswith(("learning-curve-", "q-values-", "."))]
+    if others:
+        out.append("<h4>Comparison plots</h4>")
+        out.append(_gallery(others))
+    out.append("</section>")
+    return "\n".join(out)

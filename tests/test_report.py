@@ -1,0 +1,316 @@
+"""The report page (analysis/report.py) opened in a real browser: Debian's chromium, driven by
+playwright's Python API with that executable (playwright downloads no browser here).
+
+Skipped only where chromium or playwright is missing and CI is not set; under CI it fails.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+
+from analysis import plots, report, tables
+from analysis.__main__ import main
+from analysis.analyze import summary_table
+from analysis.compare import BUDGETS, compare
+from analysis.protocol import Protocol
+from dqn_core.run_folder import RunFolder
+from jobs.status import run_status
+from tests.conftest import small_spec
+
+PROTOCOL = Protocol(episodes=8, max_episode_steps=3_000)
+EXPS = ["exp-a", "exp-b.lr1e-3"]  # exp-b.lr1e-3: a sweep's variant (its run folder says so)
+SWEEP = "exp-b.lr"
+TITLE = 'Results <b>&</b> "quoted"'
+
+
+def _chromium() -> str | None:
+    try:
+        import playwright.sync_api  # noqa: F401
+    except ImportError:
+        return None
+    return shutil.which("chromium")
+
+
+@pytest.fixture(scope="module")
+def browser():
+    executable = _chromium()
+    if executable is None:
+        why = "chromium (apt-get install chromium) or playwright (pip install playwright) is missing"
+        if os.environ.get("CI"):
+            pytest.fail(f"{why}, and CI is set: the report's browser test must run")
+        pytest.skip(why)
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as p:
+        # file:// pages are opaque origins: the flag lets a canvas read the video's pixels back
+        b = p.chromium.launch(
+            executable_path=executable,
+            args=["--no-sandbox", "--allow-file-access-from-files"],
+            timeout=120_000,
+        )
+        yield b
+        b.close()
+
+
+def _frames(n: int = 30):
+    """Breakout-sized RGB screens: a dark field, a bright paddle moving across (never blank)."""
+    for t in range(n):
+        frame = np.full((210, 160, 3), 40, np.uint8)
+        frame[180:186, 10 + 4 * t : 40 + 4 * t] = (200, 72, 72)
+        frame[20:30, :] = (66, 72, 200)
+        yield frame
+
+
+def _video(path: Path, reward: float, monkeypatch: pytest.MonkeyPatch) -> Path:
+    """An H.264 MP4 through the project's own writer (analysis.videos.render_episode), its
+    replay fed synthetic frames."""
+    import analysis.videos as videos
+
+    def fake_replay(spec, protocol, episode_seed, actions, on_frame=None, **_):
+        for frame in _frames():
+            on_frame(frame)
+        return reward
+
+    monkeypatch.setattr(videos, "replay_episode", fake_replay)
+    row = {"actions": b"", "episode_seed": 0, "reward": reward, "episode": 3}
+    return videos.render_episode(small_spec("smoke-ram"), PROTOCOL, row, path)
+
+
+def _results(root: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Summary rows (the project's summary_table) of two experiments, two seeds, three
+    checkpoints each; compare tables by every budget; real PNG plots; two MP4s."""
+    rng = np.random.default_rng(0)
+    for e, exp in enumerate(EXPS):
+        for seed in (0, 1):
+            for k, step in enumerate((1000, 2000, 3000)):
+                keys = {
+                    "checkpoint_step": step,
+                    "checkpoint_frames": 4 * step,
+                    "training_lives": 5 * (k + 1) + seed,
+                    "train_wall_s": 600.0 * (k + 1),
+                    "checkpoint_sha256": f"{e}{seed}{k}" * 16,
+                    "protocol_id": PROTOCOL.protocol_id,
+                    "spec_digest": f"digest-{exp}",
+                }
+                rewards = rng.integers(0, 10 + 5 * k + 3 * e, PROTOCOL.episodes).astype(float)
+                episodes = pa.table({"reward": rewards, "truncated": np.zeros(PROTOCOL.episodes, bool)})
+                path = tables.partition_dir(root, "summary", exp, seed) / tables.file_name(
+                    step, PROTOCOL.protocol_id
+                )
+                tables.write_once(summary_table(keys, episodes, PROTOCOL, {"agent": {"exp": exp}}), path)
+    for by in BUDGETS:
+        compare(root, EXPS, by, PROTOCOL.protocol_id)
+    summary = tables.read(root, "summary", PROTOCOL.protocol_id)
+    for exp in EXPS:
+        plots.learning_curves(summary, exp, root / "plots")
+    plots.comparison_curves(summary, EXPS, "steps", root / "plots")
+    q = np.cumsum(rng.normal(size=(50, 4)), axis=0)
+    plots.q_values_plot(
+        q,
+        ["NOOP", "FIRE", "RIGHT", "LEFT"],
+        "q",
+        root / "plots" / "q-values-exp-a-seed-0-step-0000003000.png",
+    )
+    # publish's layout for exp-a, make videos' layout for the variant
+    _video(root / "videos" / "best-exp-a-seed-0-step-0000003000-reward-12.mp4", 12.0, monkeypatch)
+    _video(
+        root / "videos" / EXPS[1] / "seed-1" / "step-0000003000-best-episode-3-reward-9.mp4", 9.0, monkeypatch
+    )
+
+
+def _runs(root: Path) -> None:
+    """exp-a seed 0: weights as make publish exports them (spec.json only); the variant's seed
+    0: a submitted run (job.json of a process long gone) with its sweep's variant.json."""
+    spec = small_spec("smoke-ram")
+    a = RunFolder.of(root, "exp-a", 0)
+    a.root.mkdir(parents=True)
+    a.spec_path.write_text(spec.model_copy(update={"name": "exp-a", "seed": 0}).model_dump_json())
+    b = RunFolder.of(root, EXPS[1], 0)
+    b.root.mkdir(parents=True)
+    b.spec_path.write_text(spec.model_copy(update={"name": EXPS[1], "seed": 0}).model_dump_json())
+    b.variant_path.write_text(f'{{"experiment": "exp-b", "variant": "{EXPS[1]}", "sweep": "{SWEEP}"}}')
+    b.job_path.write_text('{"cluster": "local", "job_id": "999999999", "pid": 999999999}')
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory) -> tuple[Path, Path]:
+    root = tmp_path_factory.mktemp("report")
+    results, runs = root / "results", root / "runs"
+    with pytest.MonkeyPatch.context() as mp:
+        _results(results, mp)
+    _runs(runs)
+    report.write_report(results, runs, [], title=TITLE)
+    return results, runs
+
+
+CELLS_JS = """() => Array.from(document.querySelectorAll('[data-value]')).map(e => ({
+    table: e.closest('[data-table]') ? e.closest('[data-table]').dataset.table : null,
+    row: e.closest('[data-row]') ? Number(e.closest('[data-row]').dataset.row) : null,
+    column: e.dataset.column, value: e.dataset.value, isNull: e.dataset.null === 'true',
+    tag: e.tagName, text: e.textContent}))"""
+
+MEDIA_JS = """() => ({
+  images: Array.from(document.images).map(i => ({src: i.getAttribute('src'), complete: i.complete,
+                                                 width: i.naturalWidth})),
+  videos: Array.from(document.querySelectorAll('video')).map(v => {
+    const out = {src: v.getAttribute('src'), ready: v.readyState, duration: v.duration,
+                 error: v.error ? v.error.code : null, width: v.videoWidth, lit: 0, canvas: null,
+                 controls: v.controls, muted: v.muted, preload: v.getAttribute('preload')};
+    try {
+      const c = document.createElement('canvas');
+      c.width = v.videoWidth; c.height = v.videoHeight;
+      const g = c.getContext('2d');
+      g.drawImage(v, 0, 0);
+      const d = g.getImageData(0, 0, c.width, c.height).data;
+      for (let i = 0; i < d.length; i += 4) if (d[i] + d[i + 1] + d[i + 2] > 60) out.lit++;
+    } catch (e) { out.canvas = String(e); }
+    return out;
+  })})"""
+
+
+def check_page(browser, page_path: Path) -> tuple[list[str], list[dict], dict]:
+    """Open the page from disk: (what is wrong with it, its data-value cells, its media)."""
+    problems: list[str] = []
+    page = browser.new_page()
+    try:
+        page.on("console", lambda m: m.type == "error" and problems.append(f"console error: {m.text}"))
+        page.on("pageerror", lambda e: problems.append(f"page error: {e}"))
+
+        def failed(request) -> None:
+            # chromium aborts a media request once it has read what it needs: no error
+            if request.resource_type == "media" and request.failure == "net::ERR_ABORTED":
+                return
+            problems.append(f"request failed: {request.url}: {request.failure}")
+
+        page.on("requestfailed", failed)
+        page.goto(page_path.resolve().as_uri(), wait_until="load", timeout=60_000)
+        try:
+            page.wait_for_function(
+                "() => Array.from(document.querySelectorAll('video'))"
+                ".every(v => v.readyState >= 2 || v.error)",
+                timeout=30_000,
+            )
+        except Exception as e:  # the checks below name the video that did not load
+            problems.append(f"videos did not load: {type(e).__name__}")
+        media = page.evaluate(MEDIA_JS)
+        cells = page.evaluate(CELLS_JS)
+        media["title"] = page.title()
+        media["h1"] = page.eval_on_selector("h1", "e => [e.textContent, e.children.length]")
+        media["states"] = page.eval_on_selector_all(
+            "table[data-table^='status-']",
+            "ts => ts.map(t => [t.dataset.table, Array.from(t.querySelectorAll('td[data-column=state]'))"
+            ".map(td => td.textContent)])",
+        )
+        media["groups"] = page.eval_on_selector_all("section.group > h2", "hs => hs.map(h => h.textContent)")
+    finally:
+        page.close()
+    for img in media["images"]:
+        if not (img["complete"] and img["width"] > 0):
+            problems.append(f"image not shown: {img['src']}")
+    for v in media["videos"]:
+        if v["error"] is not None or v["ready"] < 2 or not v["duration"] > 0:
+            problems.append(f"video does not play: {v['src']} (readyState {v['ready']}, error {v['error']})")
+        elif v["canvas"] is not None or v["lit"] == 0:
+            problems.append(f"video's first frame is blank or unreadable: {v['src']} ({v['canvas']})")
+    return problems, cells, media
+
+
+def test_report_in_chromium(browser, built):
+    results, runs = built
+    page = results / "report" / "index.html"
+    html = page.read_text()
+    assert "http://" not in html and "https://" not in html and "<script" not in html  # no network
+    problems, cells, media = check_page(browser, page)
+    assert problems == []
+
+    # every figure and every run's best-episode video is on the page, and shows
+    pngs = sorted(p.name for p in (results / "plots").glob("*.png"))
+    assert sorted(Path(i["src"]).name for i in media["images"]) == pngs
+    assert len(media["videos"]) == 2 and all(v["ready"] >= 2 and v["duration"] > 0 for v in media["videos"])
+    assert all(v["controls"] and v["muted"] and v["preload"] == "auto" for v in media["videos"])
+    assert media["title"] == TITLE and media["h1"] == [TITLE, 0]  # escaped: text, not markup
+
+    # sweeps and experiments: the variant under its sweep; run status as jobs.status gives it
+    assert media["groups"] == [f"Sweep {SWEEP}", "Experiments", "Across experiments"]
+    states = dict((name, s) for name, s in media["states"])
+    assert states["status-exp-a"] == ["published weights"]
+    assert states[f"status-{EXPS[1]}"] == [run_status(RunFolder.of(runs, EXPS[1], 0)).state]
+
+    # the numbers on the page are the Parquet's: every row and column of every compare table
+    compare_tables = {p.stem: pq.read_table(p) for p in (results / "compare").glob("*.parquet")}
+    assert {"by-lives", "by-steps", "by-hours", "literature"} <= set(compare_tables)
+    seen: dict[str, set[tuple[int, str]]] = {name: set() for name in compare_tables}
+    for c in cells:
+        if c["table"] not in compare_tables:
+            continue
+        expected = compare_tables[c["table"]].column(c["column"])[c["row"]].as_py()
+        where = f"{c['table']} row {c['row']} {c['column']}"
+        if expected is None:
+            assert c["isNull"], where
+        elif isinstance(expected, float):
+            assert float(c["value"]) == expected, where
+            if c["tag"] == "TD":  # a cell of a table as read
+                shown = report._shown(expected, c["column"])
+            elif c["tag"] == "TH":  # a matched-budget table's budget
+                shown = report._budget_text(expected, c["table"].removeprefix("by-"))
+            else:  # a number of a matched-budget or improvement cell
+                shown = report._one(expected)
+            assert c["text"].strip() == shown, where
+        elif isinstance(expected, int):
+            assert int(c["value"]) == expected and c["text"] == report._shown(expected, c["column"]), where
+        else:
+            assert c["value"] == str(expected) and c["text"] == str(expected), where
+        seen[c["table"]].add((c["row"], c["column"]))
+    for name, table in compare_tables.items():
+        every = {(i, col) for i in range(table.num_rows) for col in table.column_names}
+        assert seen[name] == every, f"{name}: cells missing from the page: {sorted(every - seen[name])[:5]}"
+
+
+def test_broken_report_is_caught(browser, built, tmp_path):
+    """The checks can fail: a figure gone, a video that is no video, a link to nothing."""
+    results = tmp_path / "results"
+    shutil.copytree(built[0], results)
+    gone = next(iter(sorted((results / "plots").glob("learning-curve-*.png"))))
+    gone.unlink()
+    video = next(iter(sorted((results / "videos").glob("*.mp4"))))
+    video.write_bytes(b"not an mp4 at all" * 100)
+    page = results / "report" / "index.html"
+    page.write_text(page.read_text().replace("</body>", '<img src="../plots/missing.png"></body>'))
+    problems, _, _ = check_page(browser, page)
+    text = "\n".join(problems)
+    assert f"image not shown: ../plots/{gone.name}" in text
+    assert "image not shown: ../plots/missing.png" in text
+    assert f"video does not play: ../videos/{video.name}" in text
+    assert "request failed" in text or "console error" in text
+
+
+@pytest.mark.unit
+def test_report_cli_mistakes_write_nothing(tmp_path, capsys):
+    empty = tmp_path / "empty"
+    assert main(["report", "--results", str(empty)]) == 2
+    assert not (empty / "report").exists()
+    assert "no evaluated checkpoints" in capsys.readouterr().err
+    results = tmp_path / "results"
+    keys = {
+        "checkpoint_step": 1000, "checkpoint_frames": 4000, "training_lives": 5, "train_wall_s": 1.0,
+        "checkpoint_sha256": "0" * 64, "protocol_id": PROTOCOL.protocol_id, "spec_digest": "d",
+    }  # fmt: skip
+    episodes = pa.table({"reward": [1.0, 2.0], "truncated": [False, False]})
+    path = tables.partition_dir(results, "summary", "exp-a", 0) / tables.file_name(1000, PROTOCOL.protocol_id)
+    tables.write_once(summary_table(keys, episodes, PROTOCOL, {}), path)
+    for argv, said in (
+        (["--exps", "exp-a nope"], "nope"),
+        (["--runs", str(tmp_path / "no-runs")], "does not exist"),
+    ):
+        assert main(["report", "--results", str(results), *argv]) == 2
+        assert said in capsys.readouterr().err
+        assert not (results / "report").exists()
+    assert main(["report", "--results", str(results)]) == 0
+    assert (results / "report" / "index.html").is_file()

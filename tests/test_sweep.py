@@ -1,0 +1,161 @@
+"""Sweeps (issue 22): a grid of overrides expanded into named variants, validated whole before
+anything is written, submitted as one array, resumed cell by cell, evaluated as it trains."""
+
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from jobs import sweep as sw
+from jobs.catalogue import SpecError
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.mark.unit
+def test_the_grid_is_the_cartesian_product_with_readable_deterministic_names():
+    s = sw.expand("image-50k-buffer", "agent.learning_rate=1e-3,2.5e-4 replay.n_step=1,3", [])
+    assert [c.name for c in s.cells] == [
+        "image-50k-buffer.lr1e-3.n1",
+        "image-50k-buffer.lr1e-3.n3",
+        "image-50k-buffer.lr2.5e-4.n1",
+        "image-50k-buffer.lr2.5e-4.n3",
+    ]
+    assert s.name == "image-50k-buffer.sweep-lr-n"
+    assert s.cells[2].overrides == ("agent.learning_rate=2.5e-4", "replay.n_step=1")
+    # the name is of the value as read, not as typed: 0.00025 and 2.5e-4 are one variant
+    again = sw.expand("image-50k-buffer", "replay.n_step=3,1 agent.learning_rate=0.00025", [])
+    assert {c.name for c in again.cells} == {"image-50k-buffer.n3.lr2.5e-4", "image-50k-buffer.n1.lr2.5e-4"}
+    specs = sw.specs(s, ["schedule.total_steps=200000"], [0, 1])
+    assert [(x.name, x.seed) for x in specs[:3]] == [
+        ("image-50k-buffer.lr1e-3.n1", 0),
+        ("image-50k-buffer.lr1e-3.n1", 1),
+        ("image-50k-buffer.lr1e-3.n3", 0),
+    ]
+    assert specs[-1].agent.learning_rate == 2.5e-4 and specs[-1].replay.n_step == 3
+    assert all(x.schedule.total_steps == 200_000 for x in specs)
+    # a name too long for the rules becomes the experiment and a short stable digest
+    grid = "agent.mlp_hidden_sizes=[64,64],[128,128] env.stack_padding=zeros"
+    long = sw.expand("image-50k-buffer", grid, [])
+    assert all(len(c.name) <= 64 and c.name.startswith("image-50k-buffer.") for c in long.cells)
+    assert [c.name for c in long.cells] == [c.name for c in sw.expand("image-50k-buffer", grid, []).cells]
+    assert [sw._float_text(v) for v in (2.5e-4, 0.001, 0.5)] == ["2.5e-4", "1e-3", "0.5"]
+
+
+@pytest.mark.unit
+@pytest.mark.parametrize(
+    "text, expected",
+    [
+        ("agent.learning_rate=1e-3,-1", r"(?s)SWEEP cell agent\.learning_rate=-1: .*greater than 0"),
+        ("agent.learning_rate=1e-3 agent.learning_rate=2e-3", "the key is given twice"),
+        ("agent.learning_rate=", "no values"),
+        ("agent.learning_rate=1e-3,,2e-3", "an empty value"),
+        ("agent.learning_rate=1e-3,1e-3", "a value is given twice"),
+        ("agent.nope=1,2", r"agent\.nope: not a field of the spec"),
+        ("agent=1,2", "agent: not a field of the spec"),
+        ("seed=0,1", "SEEDS gives the seeds"),
+        ("name=a,b", "the name is the experiment's"),
+        ("replay.capacity", "not of the form"),
+        ("replay.batch_size=32,64", "also given in OVERRIDES"),
+        ("agent.learning_rate=1e-3,0.001", "the same variant"),
+        ("", "SWEEP is empty"),
+    ],
+)
+def test_every_bad_sweep_is_one_message_naming_the_key(text, expected):
+    with pytest.raises(SpecError, match=expected):
+        if not text:
+            sw.parse(text)
+        sw.expand("smoke-ram", text, ["replay.batch_size=16"])
+
+
+@pytest.mark.unit
+def test_a_bad_cell_through_the_cli_writes_and_submits_nothing(tmp_path):
+    out = subprocess.run(
+        [sys.executable, "-m", "jobs", "submit", "--exp", "smoke-ram", "--runs", str(tmp_path / "runs"),
+         "--results", str(tmp_path / "results"), "--cluster", "local", "--seeds", "0-4",
+         "--sweep", "agent.learning_rate=1e-3,5e-4,-2 replay.n_step=1,3"],
+        capture_output=True, text=True, cwd=ROOT, timeout=120,
+    )  # fmt: skip
+    assert out.returncode == 2, out.stdout + out.stderr
+    assert out.stderr.startswith("error: SWEEP cell agent.learning_rate=-2 replay.n_step=1"), out.stderr
+    assert "Traceback" not in out.stderr and out.stdout == ""
+    assert not (tmp_path / "runs").exists() and not (tmp_path / "results").exists()
+
+
+def _submit(runs: Path, results: Path, sweep: str, *extra: str) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "jobs", "submit", "--exp", "smoke-ram", "--runs", str(runs),
+         "--results", str(results), "--cluster", "local", "--seeds", "0", "--sweep", sweep,
+         "--max-running", "1", "--follow", "1", "--wait",
+         "--overrides", "evaluation.episodes=2 evaluation.max_episode_steps=1000", *extra],
+        capture_output=True, text=True, cwd=ROOT, timeout=900,
+    )  # fmt: skip
+
+
+def _summaries(results: Path, variant: str) -> list[str]:
+    return sorted(p.name for p in (results / "summary" / f"experiment={variant}").rglob("ckpt-*.parquet"))
+
+
+def test_a_local_sweep_trains_is_evaluated_as_it_goes_and_resumes_cell_by_cell(tmp_path):
+    runs, results = tmp_path / "runs", tmp_path / "results"
+    out = _submit(runs, results, "agent.learning_rate=1e-3,5e-4")
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert "submitted sweep smoke-ram.sweep-lr: 2 runs (2 of 2 cells x 1 seeds" in out.stdout
+    assert "at most 1 at once" in out.stdout
+    cells = ["smoke-ram.lr1e-3", "smoke-ram.lr5e-4"]
+    for cell in cells:
+        run = runs / cell / "seed-0"
+        spec = json.loads((run / "spec.json").read_text())
+        record = json.loads((run / "variant.json").read_text())
+        assert spec["name"] == cell and record["sweep"] == "smoke-ram.sweep-lr"
+        assert record["experiment"] == "smoke-ram" and record["cell"] == [
+            f"agent.learning_rate={cell.removeprefix('smoke-ram.lr')}"
+        ]
+        recorded = json.loads((run / "evaluation.json").read_text())
+        assert recorded == {"results": str(results.resolve()), "follow": True}
+    # one at a time: the second run started after the first ended
+    def first(cell: str, event: str) -> float:
+        records = map(json.loads, (runs / cell / "seed-0" / "attempts.jsonl").read_text().splitlines())
+        return next(r["time"] for r in records if r["event"] == event)
+
+    starts, ends = [first(c, "start") for c in cells], [first(c, "end") for c in cells]
+    assert starts[1] >= ends[0] or starts[0] >= ends[1]
+    # every checkpoint evaluated with nobody running make analyze (the last within a minute)
+    deadline = time.monotonic() + 180
+    want = [f"ckpt-{s:010d}" for s in (1000, 2000, 3000)]
+    evaluated = lambda c: [n[:15] for n in _summaries(results, c)]  # noqa: E731
+    while time.monotonic() < deadline and any(evaluated(c) != want for c in cells):
+        time.sleep(1)
+    for cell in cells:
+        assert [n[:15] for n in _summaries(results, cell)] == want, (cell, _summaries(results, cell))
+    status = subprocess.run(
+        [sys.executable, "-m", "jobs", "status", "--runs", str(runs), "--sweep", "smoke-ram.sweep-lr"],
+        capture_output=True, text=True, cwd=ROOT, timeout=120,
+    ).stdout  # fmt: skip
+    assert "sweep smoke-ram.sweep-lr: 2 cells" in status
+    line = next(ln for ln in status.splitlines() if ln.startswith("smoke-ram.lr5e-4  "))
+    assert line.split()[:6] == ["smoke-ram.lr5e-4", "1", "1", "0", "0", "0"] and "(1 seeds)" in line
+    # the same sweep again: nothing to do; a value added: only its cell
+    again = _submit(runs, results, "agent.learning_rate=1e-3,5e-4")
+    assert again.returncode == 0 and "nothing to submit (2 finished)" in again.stdout, again.stdout
+    before = {
+        p: p.stat().st_mtime_ns
+        for p in runs.rglob("*")
+        if p.is_file() and "lr2e-4" not in str(p) and "logs" not in p.parts and "evaluation.log" not in p.name
+    }
+    more = _submit(runs, results, "agent.learning_rate=1e-3,5e-4,2e-4", "--follow", "0")
+    assert more.returncode == 0, more.stdout + more.stderr
+    assert "1 runs (1 of 3 cells x 1 seeds; 2 already finished)" in more.stdout
+    assert (runs / "smoke-ram.lr2e-4" / "seed-0" / "checkpoints" / "step-0000003000").is_dir()
+    assert {p: p.stat().st_mtime_ns for p in before} == before  # no finished run folder touched
+    # a cell's folder holding other science is refused, naming the field, nothing submitted
+    spec_path = runs / "smoke-ram.lr2e-4" / "seed-0" / "spec.json"
+    spec = json.loads(spec_path.read_text())
+    spec["replay"]["n_step"] = 3
+    spec_path.write_text(json.dumps(spec))
+    refused = _submit(runs, results, "agent.learning_rate=2e-4,1e-4")
+    assert refused.returncode == 2 and "replay.n_step: stored 3, asked 1" in refused.stderr, refused.stderr
+    assert not (runs / "smoke-ram.lr1e-4").exists()
