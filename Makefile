@@ -94,7 +94,7 @@ videos: venv
 		$(if $(MAX_EPISODE_STEPS),--max-episode-steps "$$MAX_EPISODE_STEPS")
 
 publish: venv
-	@$(PY) -m analysis publish --exps "$$EXPS" --sweep "$$SWEEP" --runs "$$RUNS" --results "$$RESULTS" --out "$$PUBLISHED" \
+	@$(PY) -m analysis publish --exps "$$EXPS" --sweep "$$SWEEP" --runs "$$RUNS" --results "$$RESULTS" --out "$$PUBLISHED" --stat "$$STAT" \
 		--episodes "$$EPISODES" $(if $(MAX_EPISODE_STEPS),--max-episode-steps "$$MAX_EPISODE_STEPS")
 
 # RUNS left at its default and absent (a fresh clone, a copied RESULTS): a report without run status

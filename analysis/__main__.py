@@ -204,17 +204,25 @@ def cmd_follow(args: argparse.Namespace) -> int:
     return 0
 
 
+def _stat(args: argparse.Namespace) -> str:
+    """``STAT``: which statistic over seeds the tables show first."""
+    from analysis.compare import STATS
+
+    if args.stat not in STATS:
+        raise UsageError(f"STAT={args.stat!r}: choose one of {', '.join(STATS)}")
+    return args.stat
+
+
 def cmd_compare(args: argparse.Namespace) -> int:
     from analysis import plots, tables
-    from analysis.compare import BUDGETS, STATS, compare
+    from analysis.compare import BUDGETS, compare
 
     experiments = args.exps.split()
     if not experiments:
         raise UsageError('EXPS is required, e.g. EXPS="ram-50k-buffer image-50k-buffer"')
     if args.by not in BUDGETS:
         raise UsageError(f"BY={args.by!r}: choose one of {', '.join(BUDGETS)}")
-    if args.stat not in STATS:
-        raise UsageError(f"STAT={args.stat!r}: choose one of {', '.join(STATS)}")
+    _stat(args)
     profile_at = _budget(args.profile_at)
     protocol = _protocol(args)
     _folder(args.results, "RESULTS", "results", writable=True)
@@ -294,7 +302,8 @@ def cmd_publish(args: argparse.Namespace) -> int:
     if out.resolve() == Path(args.results).resolve():
         raise UsageError(f"PUBLISHED={args.out!r} must differ from RESULTS")
     try:
-        done = publish(Path(args.runs), Path(args.results), experiments, out, _protocol(args))
+        stat = _stat(args)
+        done = publish(Path(args.runs), Path(args.results), experiments, out, _protocol(args), stat=stat)
     except LookupError as e:
         raise UsageError(str(e)) from None
     for note in done.notes:
@@ -378,6 +387,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--runs", default="runs")
     p.add_argument("--results", default="results")
     p.add_argument("--out", default="results/published")
+    p.add_argument("--stat", default="iqm")
     _protocol_args(p)
     p.set_defaults(fn=cmd_publish)
     p = sub.add_parser("report")

@@ -128,7 +128,12 @@ def publish_run(run: RunFolder, results: Path, out_root: Path, protocol: Protoco
 
 
 def publish(
-    runs_root: Path, results: Path, experiments: list[str], out_root: Path, protocol: Protocol
+    runs_root: Path,
+    results: Path,
+    experiments: list[str],
+    out_root: Path,
+    protocol: Protocol,
+    stat: str = "iqm",
 ) -> Published:
     """Publish every run of ``experiments`` found under ``runs_root`` and evaluated in
     ``results`` into ``out_root``, built aside and swapped in whole (nothing of an earlier
@@ -142,7 +147,7 @@ def publish(
     build = out_root.with_name(f".tmp-{out_root.name}-{os.getpid()}")
     shutil.rmtree(build, ignore_errors=True)
     try:
-        out = _publish_into(runs_root, results, experiments, build, protocol)
+        out = _publish_into(runs_root, results, experiments, build, protocol, stat)
         marker = {"kind": "publication", "experiments": experiments, "protocol_id": protocol.protocol_id}
         (build / MARKER).write_text(json.dumps(marker) + "\n")
         old = out_root.with_name(f".old-{out_root.name}-{os.getpid()}")
@@ -182,7 +187,7 @@ def refuse_foreign_target(out_root: Path, runs_root: Path, results: Path) -> Non
 
 
 def _publish_into(
-    runs_root: Path, results: Path, experiments: list[str], out_root: Path, protocol: Protocol
+    runs_root: Path, results: Path, experiments: list[str], out_root: Path, protocol: Protocol, stat: str
 ) -> Published:
     out = Published(out_root)
     for experiment in experiments:
@@ -197,7 +202,7 @@ def _publish_into(
         mine = summary.filter(pc.equal(summary["experiment"], experiment))
         out.files += plots.learning_curves(mine, experiment, out_root / "plots")
     for by in BUDGETS:
-        compare(out_root, experiments, by, protocol.protocol_id)
+        compare(out_root, experiments, by, protocol.protocol_id, stat=stat)
     for by in plots.X_AXES:
         out.files.append(plots.comparison_curves(summary, experiments, by, out_root / "plots"))
     out.files += sorted((out_root / "compare").glob("*"))

@@ -31,6 +31,12 @@ REPORT_DIR = "report"
 PAGE = "index.html"
 OTHERS = "Experiments"  # the group of the experiments that belong to no sweep
 TITLES = {"literature": "Against the literature (final and best checkpoints; best selected after the fact)"}
+SHORT = {  # headers of the evaluated-checkpoints table (the column names stay in data-column)
+    "evaluated_checkpoints": "checkpoints evaluated", "checkpoint_step": "newest step",
+    "training_lives": "lives", "n_episodes": "episodes", "reward_mean": "mean",
+    "reward_mean_ci_low": "CI low", "reward_mean_ci_high": "CI high", "reward_iqm": "IQM",
+    "human_normalized_mean": "human-normalised",
+}  # fmt: skip
 UNITS = {"steps": "agent steps", "lives": "training lives", "hours": "training hours"}
 PUBLISHED_WEIGHTS = "published weights"
 DEFAULT_TITLE = "DQN on Atari Breakout: results"
@@ -45,10 +51,12 @@ h1{font-size:1.6em;margin-bottom:.2em}h2{border-bottom:2px solid #d0d7de;padding
 h3{margin-top:1.6em}h4{margin:1em 0 .4em}
 nav ul{columns:3;list-style:none;padding-left:0}nav a{text-decoration:none}
 .meta,.note{color:#57606a;font-size:.9em}
-table.data{border-collapse:collapse;font-size:.85em;margin:.4em 0 1em;font-variant-numeric:tabular-nums}
+table.data{display:block;overflow-x:auto;max-width:100%;border-collapse:collapse;
+font-size:.85em;margin:.4em 0 1em;font-variant-numeric:tabular-nums}
 table.data th,table.data td{border:1px solid #d0d7de;padding:.2em .5em;text-align:right;white-space:nowrap}
 table.data th{background:#f6f8fa}.ci{color:#57606a}
 details{margin:0 0 1em}summary{cursor:pointer;color:#57606a;font-size:.85em}
+details.budget>summary{font-weight:600;color:#1b1f24;font-size:1em}
 table.data td.text{text-align:left}
 table.data td.state-finished,table.data td.state-published{color:#1a7f37}
 table.data td.state-failed,table.data td.state-lost,table.data td.state-unreadable{color:#cf222e}
@@ -234,7 +242,11 @@ def _cell(i: int, column: str, value: object) -> str:
 
 
 def _table(
-    name: str, table: pa.Table, rows: list[int] | None = None, css: dict[str, str] | None = None
+    name: str,
+    table: pa.Table,
+    rows: list[int] | None = None,
+    css: dict[str, str] | None = None,
+    labels: dict[str, str] | None = None,
 ) -> str:
     """``table`` (the rows of index ``rows``; None: all) as an HTML table: ``data-table`` names
     it; each cell has ``data-row`` (the row's index in the table as read), ``data-column`` and
@@ -242,7 +254,7 @@ def _table(
     columns = table.column_names
     data = table.to_pylist()
     picked = range(len(data)) if rows is None else rows
-    head = "".join(f"<th>{_e(c)}</th>" for c in columns)
+    head = "".join(f'<th title="{_e(c)}">{_e((labels or {}).get(c, c))}</th>' for c in columns)
     lines = [f'<table class="data" data-table="{_e(name)}">', f"<thead><tr>{head}</tr></thead>", "<tbody>"]
     for i in picked:
         cells = []
@@ -298,8 +310,9 @@ def _matched(name: str, table: pa.Table, rows: list[int], experiments: list[str]
     lines.append("</tbody></table>")
     bases = sorted({f"{data[i]['experiment']}: {data[i]['basis']}" for i in wanted if data[i].get("basis")})
     if bases:
+        what = "IQM and mean" if any(data[i].get("iqm") is not None for i in wanted) else "mean"
         lines.append(
-            '<p class="note">Cells: each seed&#x27;s mean evaluation reward, its IQM and mean over seeds '
+            f'<p class="note">Cells: the {what} over seeds of each seed&#x27;s mean evaluation reward '
             f"[95% bootstrap CI]; the CI of the mean is over {_e('; '.join(bases))}.</p>"
         )
     return "\n".join(lines)
@@ -418,11 +431,17 @@ def _group_section(
     keyed = {n: rows for n, t in compare.items() if (rows := _rows_of(t, members))}
     for name, rows in keyed.items():
         shown.setdefault(name, set()).update(rows)
-    for name in sorted((n for n in keyed if n.startswith("by-")), key=_budget_order):
+    for n, name in enumerate(sorted((n for n in keyed if n.startswith("by-")), key=_budget_order)):
         by = name.removeprefix("by-")
-        out.append(f"<h4>Evaluation reward at matched budgets (by {_e(by)})</h4>")
+        heading = f"Evaluation reward at matched budgets (by {_e(by)})"
+        # the first budget kind (lives, as make compare's BY) open, the others one click away
+        out.append(
+            f"<h4>{heading}</h4>" if n == 0 else f'<details class="budget"><summary>{heading}</summary>'
+        )
         out.append(_matched(name, compare[name], keyed[name], members, by))
         out.append(_details(name, compare[name], keyed[name]))
+        if n:
+            out.append("</details>")
     if not any(n.startswith("by-") for n in compare):
         out.append(
             '<p class="note">No matched-budget tables (RESULTS/compare/by-*.parquet): run make compare.</p>'
@@ -509,6 +528,7 @@ def _status(exp: str, runs_root: Path | None) -> str:
 
 
 def _evaluated(exp: str, summary: pa.Table) -> str:
+    """The newest evaluated checkpoint of each seed (of each protocol), from RESULTS/summary."""
     rows = [r for r in summary.to_pylist() if r["experiment"] == exp]
     newest: dict[tuple[int, str], dict] = {}
     count: dict[tuple[int, str], int] = {}
@@ -517,11 +537,13 @@ def _evaluated(exp: str, summary: pa.Table) -> str:
         count[key] = count.get(key, 0) + 1
         if key not in newest or r["checkpoint_step"] > newest[key]["checkpoint_step"]:
             newest[key] = r
-    cols = ["seed", "protocol_id", "checkpoint_step", "training_lives", "n_episodes", "reward_mean",
+    cols = ["protocol_id", "checkpoint_step", "training_lives", "n_episodes", "reward_mean",
             "reward_mean_ci_low", "reward_mean_ci_high", "reward_iqm", "human_normalized_mean"]  # fmt: skip
-    picked = [{"seed": k[0], "evaluated_checkpoints": count[k]} | {c: newest[k][c] for c in cols[1:]}
+    if len({k[1] for k in newest}) == 1:  # one protocol: the header names it
+        cols.remove("protocol_id")
+    picked = [{"seed": k[0], "evaluated_checkpoints": count[k]} | {c: newest[k][c] for c in cols}
               for k in sorted(newest)]  # fmt: skip
-    return _table(f"evaluated-{exp}", pa.Table.from_pylist(picked))
+    return _table(f"evaluated-{exp}", pa.Table.from_pylist(picked), labels=SHORT)
 
 
 def _gallery(paths: list[str]) -> str:

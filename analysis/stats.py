@@ -13,8 +13,9 @@ with a fixed seed: the same scores give the same interval.
   Mann-Whitney U over ``m * n``); its CI resamples X's and Y's runs independently.
 - :func:`performance_profile`: the share of runs scoring above each threshold, with a band.
 
-Numpy only: rliable itself needs arch (with statsmodels), scipy, pandas and seaborn for what
-is a hundred lines here; tests/test_stats.py checks these against rliable where it is installed.
+Numpy only: rliable 1.2.0 pulls in arch (with statsmodels, patsy, formulaic), scipy, pandas and
+seaborn for what is a hundred lines here, and its arch 7.2 does not import under the pandas 3 pip
+picks (it needs pandas < 3); tests/test_stats.py checks these against rliable where it imports.
 """
 
 from __future__ import annotations

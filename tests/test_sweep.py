@@ -136,7 +136,8 @@ def test_a_local_sweep_trains_is_evaluated_as_it_goes_and_resumes_cell_by_cell(t
         capture_output=True, text=True, cwd=ROOT, timeout=120,
     ).stdout  # fmt: skip
     assert "sweep smoke-ram.sweep-lr: 2 cells" in status
-    line = next(ln for ln in status.splitlines() if ln.startswith("smoke-ram.lr5e-4  "))
+    cell_lines = status.split("sweep smoke-ram.sweep-lr: 2 cells")[1].splitlines()
+    line = next(ln for ln in cell_lines if ln.startswith("smoke-ram.lr5e-4  "))
     assert line.split()[:6] == ["smoke-ram.lr5e-4", "1", "1", "0", "0", "0"] and "(1 seeds)" in line
     # the same sweep again: nothing to do; a value added: only its cell
     again = _submit(runs, results, "agent.learning_rate=1e-3,5e-4")
