@@ -2,8 +2,9 @@
 
 Started by the job layer after each committed checkpoint (``jobs/follow.py``), in a process or
 job of its own. One evaluation per run at a time (``flock`` on the run folder's
-``.evaluation.lock``): a start that finds it held exits at once, and the holder, before it
-lets go, looks again for checkpoints committed meanwhile, so none is left behind. Tables appear
+``.evaluation.lock``) and at most one waiting behind it: a start finds either nothing
+running (it runs), or one running and none waiting (it waits, and then evaluates whatever is
+pending), or one waiting (it exits: the waiter will see its checkpoint). Tables appear
 whole (``tables.write_once``), so a kill at any instant leaves no partial table; the next start
 evaluates what the killed one did not finish.
 """
@@ -40,30 +41,43 @@ def pending_steps(run: RunFolder, results: Path, protocol: Protocol) -> list[int
 def follow(
     runs_root: Path, results: Path, experiment: str, seed: int, protocol: Protocol
 ) -> AnalyzeReport | None:
-    """Evaluate every pending checkpoint of one run; None when another evaluation holds the
-    run (it takes what is pending)."""
+    """Evaluate every pending checkpoint of one run; None when this start was not needed.
+
+    Two locks: one evaluation runs (``.evaluation.lock``) and at most one waits behind it
+    (``.evaluation.lock.next``). A start that finds a waiter exits at once: the waiter runs
+    after the runner and sees every checkpoint committed meanwhile. A runner killed mid-way
+    (kill -9, pre-emption) lets the waiter in, which evaluates what the runner left."""
     run = RunFolder.of(runs_root, experiment, seed)
-    total = AnalyzeReport()
-    while True:
-        stuck = False
-        fd = os.open(run.evaluation_lock_path, os.O_RDWR | os.O_CREAT, 0o644)
+    wait_fd = os.open(run.evaluation_wait_lock_path, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
         try:
-            try:
-                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except BlockingIOError:
-                log.info("%s seed %d: another evaluation follows this run; it takes these", experiment, seed)
-                return total if total.evaluated else None
-            while pending := pending_steps(run, results, protocol):
-                log.info("%s seed %d: evaluating steps %s", experiment, seed, pending)
-                report = analyze(runs_root, results, experiment, seed, protocol)
-                total.evaluated += report.evaluated
-                total.episodes += report.episodes
-                total.skipped_bad += report.skipped_bad
-                if report.evaluated == 0:  # what is left fails verification: the next start tries
-                    stuck = True
-                    break
+            fcntl.flock(wait_fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            log.info(
+                "%s seed %d: an evaluation already waits to follow this run; it takes these", experiment, seed
+            )
+            return None
+        run_fd = os.open(run.evaluation_lock_path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(run_fd, fcntl.LOCK_EX)  # behind the one running, if any
+            os.close(wait_fd)  # the next start may wait now
+            wait_fd = -1
+            return _evaluate_pending(run, runs_root, results, protocol)
         finally:
-            os.close(fd)  # releases the lock
-        # a checkpoint committed after the last look, whose own start found the lock held
-        if stuck or not pending_steps(run, results, protocol):
-            return total
+            os.close(run_fd)  # releases the lock
+    finally:
+        if wait_fd >= 0:
+            os.close(wait_fd)
+
+
+def _evaluate_pending(run: RunFolder, runs_root: Path, results: Path, protocol: Protocol) -> AnalyzeReport:
+    total = AnalyzeReport()
+    while pending := pending_steps(run, results, protocol):
+        log.info("%s seed %s: evaluating steps %s", run.experiment, run.seed, pending)
+        report = analyze(runs_root, results, run.experiment, run.seed, protocol)
+        total.evaluated += report.evaluated
+        total.episodes += report.episodes
+        total.skipped_bad += report.skipped_bad
+        if report.evaluated == 0:  # what is left fails verification: the next start tries again
+            break
+    return total

@@ -127,6 +127,11 @@ class RunFolder:
         """Held by the one evaluation that follows this run at a time."""
         return self.root / ".evaluation.lock"
 
+    @property
+    def evaluation_wait_lock_path(self) -> Path:
+        """Held by the one evaluation that waits behind the running one (at most one waits)."""
+        return self.root / ".evaluation.lock.next"
+
     @contextmanager
     def exclusive(self, wait_s: float = 0.0) -> Iterator[None]:
         """Hold the run folder's exclusive lock (``flock``; the kernel drops it when the holder
