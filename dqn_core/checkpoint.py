@@ -19,13 +19,15 @@ import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import torch
 
 from dqn_core import codec
 from dqn_core.run_folder import CHECKPOINT_PREFIX
+
+if TYPE_CHECKING:
+    import torch  # imported where used: status and submit read checkpoints without it (seconds)
 
 log = logging.getLogger(__name__)
 
@@ -98,6 +100,8 @@ def _write_file(path: Path, payload: bytes | np.ndarray) -> dict[str, Any]:
 
 
 def _torch_bytes(obj: Any) -> bytes:
+    import torch
+
     buf = io.BytesIO()
     torch.save(obj, buf)
     return buf.getvalue()
@@ -275,6 +279,8 @@ def latest_verified(checkpoints_dir: Path, need_replay: bool, deep: bool = True)
 
 
 def load_torch(ckpt: Checkpoint, name: str, device: torch.device | str = "cpu") -> Any:
+    import torch
+
     return torch.load(ckpt.path / f"{name}.pt", map_location=device, weights_only=True)
 
 

@@ -22,13 +22,16 @@ def format_duration(seconds: float | None) -> str:
     return f"{h}h{m:02d}m" if h else f"{m}m{s:02d}s"
 
 
-def atomic_write_text(path: Path, text: str) -> None:
-    """Replace ``path`` by rename from a temporary sibling: readers see old or new, never half."""
+def atomic_write_text(path: Path, text: str, fsync: bool = True) -> None:
+    """Replace ``path`` by rename from a temporary sibling: readers see old or new, never half.
+    ``fsync=False``: the caller syncs once for many files (``os.sync()``) before it reports
+    them written (a sweep's submit writes thousands)."""
     tmp = path.with_name(f".tmp-{path.name}-{os.getpid()}")
     with open(tmp, "w") as f:
         f.write(text)
         f.flush()
-        os.fsync(f.fileno())  # a crash after the rename must not leave an empty file
+        if fsync:
+            os.fsync(f.fileno())  # a crash after the rename must not leave an empty file
     os.replace(tmp, path)
 
 

@@ -49,6 +49,11 @@ def experiment_logs(runs_root: Path | str, experiment: str, kind: str) -> Path:
     return Path(runs_root) / experiment / f"{kind}-logs"
 
 
+def sweep_record_path(runs_root: Path | str, sweep: str) -> Path:
+    """A sweep's own record: its experiment, keys, values and cells (``sweep.json``)."""
+    return Path(runs_root) / sweep / "sweep.json"
+
+
 @dataclass(frozen=True)
 class RunFolder:
     """``RUNS/<experiment>/seed-<seed>/`` and everything under it."""
@@ -126,6 +131,12 @@ class RunFolder:
     def evaluation_lock_path(self) -> Path:
         """Held by the one evaluation that follows this run at a time."""
         return self.root / ".evaluation.lock"
+
+    @property
+    def verified_path(self) -> Path:
+        """Which checkpoints hashed whole, and the files' stat signature then: a status line
+        re-hashes a finished run's final checkpoint only once a file of it has changed."""
+        return self.root / ".verified.json"
 
     @property
     def evaluation_wait_lock_path(self) -> Path:

@@ -193,6 +193,7 @@ def cmd_submit(args: argparse.Namespace) -> int:
     )
     runs_arg = "" if str(runs_root) == "runs" else f" RUNS={shlex.quote(str(runs_root))}"
     if sweep is not None:
+        sw.write_grid(runs_root, sweep)
         cells = len({s.spec.name for s in submitted})
         ids = sorted({str(s.job.job_id).split("_")[0] for s in submitted})
         print(

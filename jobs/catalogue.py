@@ -6,6 +6,8 @@ the field and what is allowed; nothing has been written or submitted yet when it
 
 from __future__ import annotations
 
+import copy
+import functools
 import re
 import shlex
 import tomllib
@@ -51,13 +53,7 @@ def load_experiment(
             f"EXP={shown!r}: an experiment name is lower-case letters, digits, '.', '_' and '-' "
             f"(at most {NAME_MAX_CHARS}), never a path; known experiments: {', '.join(known_experiments())}"
         )
-    path = EXPERIMENTS_DIR / f"{name}.toml"
-    if not path.is_file():
-        raise SpecError(f"unknown experiment {name!r}; known experiments: {', '.join(known_experiments())}")
-    try:
-        data: dict[str, Any] = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as e:
-        raise SpecError(f"{path}: not valid TOML: {e}") from e
+    data = copy.deepcopy(_experiment_file(name))
     data["name"] = name
     seen: set[str] = set()
     for item in overrides or []:
@@ -75,6 +71,18 @@ def load_experiment(
     if variant is not None:
         data["name"] = variant
     return validate(data)
+
+
+@functools.lru_cache(maxsize=64)
+def _experiment_file(name: str) -> dict[str, Any]:
+    """An experiment's TOML, parsed once per process (a sweep loads it for every run)."""
+    path = EXPERIMENTS_DIR / f"{name}.toml"
+    if not path.is_file():
+        raise SpecError(f"unknown experiment {name!r}; known experiments: {', '.join(known_experiments())}")
+    try:
+        return tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as e:
+        raise SpecError(f"{path}: not valid TOML: {e}") from e
 
 
 def validate(data: dict[str, Any]) -> ExperimentSpec:

@@ -22,13 +22,11 @@ from pathlib import Path
 from typing import Any
 
 import submitit
-import torch
 from pydantic import BaseModel
 
 from dqn_core import checkpoint as ckpt_io
 from dqn_core.metrics import atomic_write_text
 from dqn_core.run_folder import RunBusy, RunFolder
-from dqn_core.trainer import train
 from jobs import follow, ledger
 from jobs.spec import ExperimentSpec
 
@@ -96,6 +94,10 @@ class TrainingJob:
         terminated: threading.Event,
         forward: Any,
     ) -> str:
+        import torch  # here, not at the top: submitting a thousand runs never loads torch
+
+        from dqn_core.trainer import train
+
         spec = self.spec
         env = submitit.JobEnvironment()
         job_id = env.job_id if env.activated() else "debug"

@@ -22,7 +22,7 @@ log = logging.getLogger(__name__)
 CAUSES = ("finished", "already_finished", "preempted", "timeout", "crash", "failed", "budget")
 
 
-def _append(path: Path, record: dict[str, Any]) -> None:
+def _append(path: Path, record: dict[str, Any], fsync: bool = True) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     with open(path, "a+b") as f:
         f.seek(0, os.SEEK_END)
@@ -32,7 +32,8 @@ def _append(path: Path, record: dict[str, Any]) -> None:
             torn = f.read(1) != b"\n"  # a kill mid-append: end that line, never glue onto it
         f.write((b"\n" if torn else b"") + (json.dumps(record) + "\n").encode())
         f.flush()
-        os.fsync(f.fileno())
+        if fsync:  # else the caller syncs once for many (a sweep's submit)
+            os.fsync(f.fileno())
 
 
 def read(path: Path) -> list[dict[str, Any]]:
@@ -100,9 +101,9 @@ def code_version() -> str:
     return out.stdout.strip() if out.returncode == 0 and out.stdout.strip() else "unknown"
 
 
-def record_submit(path: Path, job_id: str, cluster: str) -> None:
+def record_submit(path: Path, job_id: str, cluster: str, fsync: bool = True) -> None:
     """A submission: crash retries are counted from here on."""
-    _append(path, {"event": "submit", "job_id": job_id, "cluster": cluster, "time": time.time()})
+    _append(path, {"event": "submit", "job_id": job_id, "cluster": cluster, "time": time.time()}, fsync)
 
 
 def start_attempt(path: Path, job_id: str) -> int:

@@ -8,6 +8,7 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
+import os
 import shutil
 import subprocess
 import time
@@ -196,12 +197,11 @@ def _run_status(run: RunFolder) -> RunStatus | None:
             run.experiment, -1 if run.seed is None else run.seed, "unreadable", 0, 0, None, "-", "-",
             None, None, None, f"{run.spec_path} is empty, torn or not a spec",
         )  # fmt: skip
-    latest = ckpt_io.latest_verified(run.checkpoints, need_replay=False, deep=False)
-    newest = None if latest is None else latest.step
+    newest, folder, hashed = _newest_checkpoint(run)
     final_error = None
-    if latest is not None and newest is not None and newest >= total:
+    if folder is not None and newest is not None and newest >= total and not hashed:
         try:  # "finished" as submit and the trainer judge it: the final checkpoint hashed whole
-            ckpt_io.verify(latest.path, deep=True)
+            verify_deep_once(run, folder)
         except ckpt_io.CheckpointError as e:
             final_error = f"the final checkpoint fails verification ({e}); make submit resumes before it"
     progress = read_json(run.progress) or {}
@@ -268,6 +268,65 @@ def _run_status(run: RunFolder) -> RunStatus | None:
         eval_mean,
         eval_step,
     )
+
+
+def _signature(folder: Path) -> list[list[Any]]:
+    """Every file of a checkpoint folder with its size, mtime, ctime and inode: a write to any
+    of them (even one that restores size and mtime) changes the ctime, which no user sets."""
+    out = []
+    top = str(folder)
+    for where, _, names in os.walk(top):  # os.walk, not pathlib: status reads a thousand of these
+        rel = where[len(top) + 1 :]
+        for name in names:
+            st = os.stat(os.path.join(where, name))
+            out.append([os.path.join(rel, name), st.st_size, st.st_mtime_ns, st.st_ctime_ns, st.st_ino])
+    return sorted(out)
+
+
+def _verified_cache(run: RunFolder) -> dict[str, Any]:
+    try:
+        cache = json.loads(run.verified_path.read_text())
+    except (OSError, ValueError):
+        return {}
+    return cache if isinstance(cache, dict) else {}
+
+
+def _newest_checkpoint(run: RunFolder) -> tuple[int | None, Path | None, bool]:
+    """(step, folder, hashed whole) of the newest checkpoint that verifies: the newest folder
+    itself when its files are as they were when it was hashed whole (``.verified.json``), else
+    what ``latest_verified`` finds (sizes and state.json checked)."""
+    dirs = ckpt_io.committed_dirs(run.checkpoints)
+    if dirs:
+        cached = _verified_cache(run).get(dirs[0].name)
+        if cached is not None and cached == _signature(dirs[0]):
+            return ckpt_io.step_of_name(dirs[0]), dirs[0], True
+    latest = ckpt_io.latest_verified(run.checkpoints, need_replay=False, deep=False)
+    return (None, None, False) if latest is None else (latest.step, latest.path, False)
+
+
+def verify_deep_once(run: RunFolder, folder: Path) -> None:
+    """``checkpoint.verify(folder, deep=True)``, remembered in the run folder (``.verified.json``)
+    with the files' stat signature: the next status hashes it again only once a file changed.
+    Raises CheckpointError as verify does (and forgets it)."""
+    cache = _verified_cache(run)
+    signature = _signature(folder)
+    if cache.get(folder.name) == signature:
+        return
+    cache.pop(folder.name, None)
+    try:
+        ckpt_io.verify(folder, deep=True)
+    except ckpt_io.CheckpointError:
+        _store(run.verified_path, cache)
+        raise
+    cache[folder.name] = signature
+    _store(run.verified_path, cache)
+
+
+def _store(path: Path, cache: dict[str, Any]) -> None:
+    from dqn_core.metrics import atomic_write_text
+
+    with contextlib.suppress(OSError):  # a read-only run folder: hash again next time
+        atomic_write_text(path, json.dumps(cache) + "\n")
 
 
 def _evaluation(run: RunFolder) -> tuple[int | None, float | None, int | None]:

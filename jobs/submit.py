@@ -24,7 +24,6 @@ from dqn_core import checkpoint as ckpt_io
 from dqn_core.metrics import atomic_write_text
 from dqn_core.run_folder import RunFolder, experiment_logs
 from dqn_core.schedules import checkpoint_steps
-from dqn_core.trainer import NotResumable, refuse_unresumable
 from jobs import ledger
 from jobs.catalogue import SpecError
 from jobs.job import TrainingJob, warning_signal
@@ -79,6 +78,9 @@ def check_run_folder(spec: ExperimentSpec, runs_root: Path) -> tuple[RunFolder, 
     # skipped here as the trainer skips it, never a decode error
     latest = ckpt_io.latest_verified(run.checkpoints, need_replay=False, deep=False)
     if latest is not None:
+        # the trainer loads torch (seconds): only for a run that has checkpoints
+        from dqn_core.trainer import NotResumable, refuse_unresumable
+
         try:
             refuse_unresumable(latest, SimpleNamespace(observation=spec.env.observation))
         except NotResumable as e:
@@ -440,16 +442,20 @@ def submit(
     created = {_topmost_missing(run.root) for run in runs if not run.root.exists()}
     if len(runs) > 1 and not logs.exists():
         created.add(_topmost_missing(logs))
-    for i, (spec, run) in enumerate(zip(specs, runs, strict=True)):
+    one = len(runs) == 1
+    texts = [spec.to_json() for spec in specs]
+    for i, run in enumerate(runs):
         run.root.mkdir(parents=True, exist_ok=True)
         if not run.spec_path.exists():
-            atomic_write_text(run.spec_path, spec.to_json())
+            atomic_write_text(run.spec_path, texts[i], fsync=one)
         if records is not None:
             from jobs.sweep import write_record
 
-            write_record(run, records[i])
+            write_record(run, records[i], fsync=one)
         if results_root is not None:
-            record_evaluation(run, results_root, follow)
+            record_evaluation(run, results_root, follow, fsync=one)
+    if not one:
+        os.sync()  # one sync for every file written above, not an fsync each (seconds for a sweep)
     jobs_: list[Any] = []
     detach = _detached_stdio(logs / "controller.log") if cluster == "local" else contextlib.nullcontext()
     try:
@@ -469,21 +475,23 @@ def submit(
             "without GPUs, resources.partition, resources.mem_gb)"
         ) from None
     out = []
-    for spec, run, job in zip(specs, runs, jobs_, strict=True):
-        if run.spec_path.read_text() != spec.to_json():  # new resources.*/fault.*, or new fields
-            atomic_write_text(run.spec_path, spec.to_json())
-        ledger.record_submit(run.ledger, str(job.job_id), cluster)
+    for text, spec, run, job in zip(texts, specs, runs, jobs_, strict=True):
+        if run.spec_path.read_text() != text:  # new resources.*/fault.*, or new fields
+            atomic_write_text(run.spec_path, text, fsync=one)
+        ledger.record_submit(run.ledger, str(job.job_id), cluster, fsync=one)
         info: dict[str, Any] = {"cluster": cluster, "job_id": str(job.job_id), "logs": str(job.paths.stdout)}
         if cluster == "local":  # a PID alone may later name another process
             info["start_ticks"] = process_start_ticks(int(job.job_id))
         elif cluster == "debug":  # runs in this very process
             info["pid"], info["start_ticks"] = os.getpid(), process_start_ticks(os.getpid())
-        atomic_write_text(run.job_path, json.dumps(info) + "\n")
+        atomic_write_text(run.job_path, json.dumps(info) + "\n", fsync=one)
         out.append(Submitted(spec, run, job))
+    if not one:
+        os.sync()
     return out
 
 
-def record_evaluation(run: RunFolder, results_root: Path, follow: bool) -> Path:
+def record_evaluation(run: RunFolder, results_root: Path, follow: bool, fsync: bool = True) -> Path:
     """Write ``evaluation.json``: the RESULTS the evaluation that follows training writes to
     and whether it is on. A RESULTS recorded before is kept (a resubmit must not split one
     run's tables over two roots); returns the RESULTS in force."""
@@ -500,7 +508,7 @@ def record_evaluation(run: RunFolder, results_root: Path, follow: bool) -> Path:
             file=sys.stderr,
         )
     record = {"results": kept or wanted, "follow": follow}
-    atomic_write_text(run.evaluation_path, json.dumps(record) + "\n")
+    atomic_write_text(run.evaluation_path, json.dumps(record) + "\n", fsync=fsync)
     return Path(record["results"])
 
 

@@ -14,15 +14,18 @@ from __future__ import annotations
 import hashlib
 import itertools
 import json
+import math
 import re
 import shlex
 from dataclasses import dataclass
+from decimal import Decimal
+from pathlib import Path
 from typing import Any
 
 from pydantic import BaseModel
 
 from dqn_core.metrics import atomic_write_text
-from dqn_core.run_folder import RunFolder
+from dqn_core.run_folder import RunFolder, sweep_record_path
 from jobs.catalogue import SpecError, load_experiment
 from jobs.spec import NAME_MAX_CHARS, NAME_PATTERN, ExperimentSpec
 
@@ -65,15 +68,24 @@ class Sweep:
     cells: tuple[Cell, ...]
 
     def record(self, cell: Cell, overrides: list[str]) -> dict[str, Any]:
-        """What a variant's run folder keeps of it (``variant.json``)."""
+        """What a variant's run folder keeps of it (``variant.json``); the grid is the sweep's
+        own record (``RUNS/<sweep>/sweep.json``)."""
         return {
             "experiment": self.experiment,
             "variant": cell.name,
             "cell": list(cell.overrides),
             "overrides": overrides,  # OVERRIDES given beside the sweep, the same for every cell
             "sweep": self.name,
-            "sweep_keys": list(self.keys),
-            "sweep_values": [list(v) for v in self.values],
+        }
+
+    def grid(self) -> dict[str, Any]:
+        """The sweep's record: its experiment, keys and values, and its cells' names."""
+        return {
+            "sweep": self.name,
+            "experiment": self.experiment,
+            "keys": list(self.keys),
+            "values": [list(v) for v in self.values],
+            "cells": [c.name for c in self.cells],
         }
 
 
@@ -166,17 +178,17 @@ def _label(key: str, value: Any) -> str:
 
 
 def _float_text(value: float) -> str:
-    """The shortest exact spelling, scientific below 0.01: 0.00025 -> 2.5e-4, 0.001 -> 1e-3."""
-    if value != 0 and abs(value) < 0.01:
-        mantissa, exponent = f"{value:e}".split("e")
-        mantissa = mantissa.rstrip("0").rstrip(".")
-        for digits in range(1, 18):  # as few digits as give the value back
-            m = f"{float(mantissa):.{digits}g}"
-            if float(f"{m}e{int(exponent)}") == value:
-                mantissa = m
-                break
-        return f"{mantissa}e{int(exponent)}"
-    return repr(value)
+    """The shortest exact spelling (Python's repr), scientific below 0.01: 0.00025 -> 2.5e-4,
+    0.001 -> 1e-3, 1.7e-05 -> 1.7e-5."""
+    text = repr(value)
+    if value == 0 or abs(value) >= 0.01 or not math.isfinite(value):
+        return text
+    sign, digits, exponent = Decimal(text).as_tuple()
+    assert isinstance(exponent, int)
+    while len(digits) > 1 and digits[-1] == 0:
+        digits, exponent = digits[:-1], exponent + 1
+    mantissa = str(digits[0]) + ("." + "".join(map(str, digits[1:])) if len(digits) > 1 else "")
+    return f"{'-' if sign else ''}{mantissa}e{exponent + len(digits) - 1}"
 
 
 def variant_name(experiment: str, cell: list[tuple[str, Any]]) -> str:
@@ -253,10 +265,10 @@ def specs(sweep: Sweep, overrides: list[str], seeds: list[int | None]) -> list[E
     return out
 
 
-def write_record(run: RunFolder, record: dict[str, Any]) -> None:
+def write_record(run: RunFolder, record: dict[str, Any], fsync: bool = True) -> None:
     """``variant.json`` in a variant's run folder; a sweep that later gains values rewrites it
     with the grid it now belongs to."""
-    atomic_write_text(run.variant_path, json.dumps(record, indent=2, sort_keys=True) + "\n")
+    atomic_write_text(run.variant_path, json.dumps(record, indent=2, sort_keys=True) + "\n", fsync=fsync)
 
 
 def read_record(run: RunFolder) -> dict[str, Any] | None:
@@ -266,3 +278,18 @@ def read_record(run: RunFolder) -> dict[str, Any] | None:
     except (OSError, ValueError):
         return None
     return record if isinstance(record, dict) else None
+
+
+def write_grid(runs_root: Path, sweep: Sweep) -> None:
+    """``RUNS/<sweep>/sweep.json``: the grid as now submitted; cells submitted before under
+    this sweep with values since dropped from the command stay listed (their runs are kept)."""
+    path = sweep_record_path(runs_root, sweep.name)
+    grid = sweep.grid()
+    try:
+        old = json.loads(path.read_text())
+        earlier = [c for c in old.get("cells", []) if isinstance(c, str) and c not in grid["cells"]]
+    except (OSError, ValueError, AttributeError):
+        earlier = []
+    grid["cells"] = [*earlier, *grid["cells"]]
+    path.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(path, json.dumps(grid, indent=2) + "\n")

@@ -252,7 +252,9 @@ def test_submit_refuses_a_job_no_node_of_its_partition_can_run(tmp_path, overrid
 def test_status_shows_why_a_slurm_job_is_pending(tmp_path):
     env = fake_commands(
         tmp_path,
-        squeue='case "$*" in *%r*) echo PartitionConfig;; *) echo PENDING;; esac',
+        # status reads the whole queue once (%i %T %r); single-job queries as before
+        squeue='case "$*" in *%i*) echo "77 PENDING PartitionConfig";; *%r*) echo PartitionConfig;; '
+        '*) echo PENDING;; esac',
     )
     hand_run(tmp_path, cluster="slurm", job_id="77", logs="x")
     out = jobs_cli("status", "--runs", str(tmp_path / "runs"), env=env)

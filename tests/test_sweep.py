@@ -160,3 +160,14 @@ def test_a_local_sweep_trains_is_evaluated_as_it_goes_and_resumes_cell_by_cell(t
     refused = _submit(runs, results, "agent.learning_rate=2e-4,1e-4")
     assert refused.returncode == 2 and "replay.n_step: stored 3, asked 1" in refused.stderr, refused.stderr
     assert not (runs / "smoke-ram.lr1e-4").exists()
+
+
+@pytest.mark.unit
+def test_float_labels_read_back_exactly_so_no_two_values_share_a_name():
+    """200 learning rates 1e-4 .. 2e-2: 200 distinct names, each label reading back as its value
+    (a label that rounded would put two cells into one run folder)."""
+    values = [1e-4 * (k + 1) for k in range(200)]
+    labels = [sw._float_text(v) for v in values]
+    assert len(set(labels)) == 200 and [float(x) for x in labels] == values
+    s = sw.expand("smoke-ram", "agent.learning_rate=" + ",".join(f"{v:.6g}" for v in values), [])
+    assert len({c.name for c in s.cells}) == 200
