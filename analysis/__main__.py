@@ -204,6 +204,24 @@ def cmd_follow(args: argparse.Namespace) -> int:
     return 0
 
 
+def _protocols_there(results: Path, experiments: list[str]) -> str:
+    """``; evaluated there under EPISODES=2 MAX_EPISODE_STEPS=1000``: the protocols the
+    experiments' rows do have (the evaluation that follows training may use others)."""
+    import json as _json
+
+    import pyarrow.parquet as pq
+
+    found = set()
+    for exp in experiments:
+        for path in sorted((results / "summary" / f"experiment={exp}").glob("seed=*/ckpt-*.parquet"))[:50]:
+            try:
+                meta = _json.loads((pq.read_schema(path).metadata or {})[b"protocol"])
+                found.add(f"EPISODES={meta['episodes']} MAX_EPISODE_STEPS={meta['max_episode_steps']}")
+            except (OSError, ValueError, KeyError, TypeError):
+                continue
+    return f"; evaluated there under {' or '.join(sorted(found))}" if found else ""
+
+
 def _stat(args: argparse.Namespace) -> str:
     """``STAT``: which statistic over seeds the tables show first."""
     from analysis.compare import STATS
@@ -230,7 +248,8 @@ def cmd_compare(args: argparse.Namespace) -> int:
         options = {"stat": args.stat, "profile_at": profile_at}
         print(compare(Path(args.results), experiments, args.by, protocol.protocol_id, **options))
     except LookupError as e:
-        raise UsageError(f"{e} (under the protocol of EPISODES={protocol.episodes})") from None
+        asked = f"EPISODES={protocol.episodes} MAX_EPISODE_STEPS={protocol.max_episode_steps}"
+        raise UsageError(f"{e} (under {asked}{_protocols_there(Path(args.results), experiments)})") from None
     summary = tables.read(Path(args.results), "summary", protocol.protocol_id)
     plots.comparison_curves(summary, experiments, args.by, Path(args.results) / "plots")
     print(f"\nwritten under {args.results}/compare and {args.results}/plots")
@@ -325,6 +344,7 @@ def cmd_report(args: argparse.Namespace) -> int:
             raise UsageError(f"RUNS={args.runs!r} does not exist: name the run folders, or RUNS= for none")
     elif (results / PUBLICATION_MARKER).is_file() and (results / "runs").is_dir():
         runs = results / "runs"  # a publication's exported weights
+    _refresh_compare(results, args)
     try:
         page = write_report(results, runs, args.exps.split())
     except LookupError as e:
@@ -333,11 +353,37 @@ def cmd_report(args: argparse.Namespace) -> int:
     return 0
 
 
+def _refresh_compare(results: Path, args: argparse.Namespace) -> None:
+    """The compare tables of exactly the report's experiments, built anew from the summary
+    (tables left by an earlier `make compare` of other experiments would be stale here); a
+    refusal (mixed science) is a warning and the page says what it has."""
+    from analysis import tables
+    from analysis.compare import BUDGETS, compare
+
+    protocol = _protocol(args)
+    summary = tables.read(results, "summary", protocol.protocol_id)
+    if not summary.num_rows:
+        return
+    present = set(summary["experiment"].to_pylist())
+    wanted = args.exps.split() or sorted(present)
+    experiments = [e for e in wanted if e in present]
+    if not experiments:
+        return
+    try:
+        for by in BUDGETS:
+            compare(results, experiments, by, protocol.protocol_id, stat=_stat(args))
+    except LookupError as e:
+        print(f"warning: the compare tables were not rebuilt: {e}", file=sys.stderr)
+
+
+
 def _for_sweep(args: argparse.Namespace) -> int:
     """``SWEEP=<name>``: the command over every variant of that sweep (EXP or EXPS must then be
     empty); the exit status is the worst of them."""
     from dqn_core.run_folder import sweeps_of
 
+    if not args.runs:
+        raise UsageError(f"SWEEP={args.sweep!r} needs RUNS: the run folders say which variants a sweep has")
     sweeps = sweeps_of(args.runs)
     cells = sweeps.get(args.sweep)
     if not cells:
@@ -393,6 +439,8 @@ def main(argv: list[str] | None = None) -> int:
     p = sub.add_parser("report")
     p.add_argument("--exps", default="", help="empty: every experiment in RESULTS/summary")
     p.add_argument("--runs", default="", help="run folders for the status of each run; empty: none")
+    p.add_argument("--stat", default="iqm")
+    _protocol_args(p)
     p.add_argument("--results", default="results")
     p.set_defaults(fn=cmd_report)
     for q in sub.choices.values():

@@ -139,6 +139,53 @@ def cmd_submit(args: argparse.Namespace) -> int:
             max_running = sub.local_slots(specs[0])
     else:
         specs = [load_experiment(args.exp, seed, overrides) for seed in seeds]
+    if sweep is None:
+        return _submit_checked(args, sub, cluster, runs_root, results_root, specs, seeds, None, max_running)
+    # one sweep submit at a time: two at once would both find its runs idle and both submit
+    with _sweep_lock(runs_root, sweep.name):
+        return _submit_checked(args, sub, cluster, runs_root, results_root, specs, seeds, sweep, max_running)
+
+
+@contextlib.contextmanager
+def _sweep_lock(runs_root: Path, name: str):
+    """``RUNS/<sweep>/.submit.lock`` (flock) for the whole check-then-submit of a sweep."""
+    import fcntl
+
+    from dqn_core.run_folder import sweep_record_path
+
+    folder = sweep_record_path(runs_root, name).parent
+    created = None if folder.exists() else folder
+    while created is not None and not created.parent.exists():
+        created = created.parent  # the topmost folder the mkdir below makes
+    folder.mkdir(parents=True, exist_ok=True)
+    fd = os.open(folder / ".submit.lock", os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)  # another submit of this sweep: wait for it, then see its jobs
+        yield
+    except BaseException:
+        # refused before anything was submitted: leave nothing behind (never a run folder)
+        if created is not None and not (folder / "sweep.json").exists() and not _holds_runs(created):
+            os.close(fd)
+            fd = -1
+            import shutil
+
+            shutil.rmtree(created, ignore_errors=True)
+        raise
+    finally:
+        if fd >= 0:
+            os.close(fd)
+
+
+def _holds_runs(folder: Path) -> bool:
+    return any(folder.rglob("spec.json"))
+
+
+def _submit_checked(args, sub, cluster, runs_root, results_root, specs, seeds, sweep, max_running) -> int:
+    """The one submit path of single runs, seed arrays and sweeps: check every run, then
+    submit what is left as one array."""
+    from jobs import sweep as sw
+
+    overrides = parse_overrides(args.overrides)
     sub.check_cluster_fits(specs, cluster, runs_root)
     pending, pending_runs, finished_n = [], [], 0
     for spec in specs:
@@ -172,9 +219,11 @@ def cmd_submit(args: argparse.Namespace) -> int:
         pending, pending_runs = [pending[i] for i in keep], [pending_runs[i] for i in keep]
     if not pending:
         if sweep is not None:
-            print(f"sweep {sweep.name}: nothing to submit ({finished_n} finished)")
+            print(f"sweep {sweep.name}: nothing to submit ({finished_n} finished or at their budget)")
         return 0
     _refuse_if_running(pending, runs_root)
+    if cluster == "slurm" and len(pending) > 1:
+        sub.check_array_size(len(pending))
     follow = parse_follow(args.follow, pending[0])
     records = None
     if sweep is not None:
@@ -198,7 +247,7 @@ def cmd_submit(args: argparse.Namespace) -> int:
         ids = sorted({str(s.job.job_id).split("_")[0] for s in submitted})
         print(
             f"submitted sweep {sweep.name}: {len(submitted)} runs ({cells} of {len(sweep.cells)} cells x "
-            f"{len(seeds)} seeds; {finished_n} already finished) as {cluster} job "
+            f"{len(seeds)} seeds; {finished_n} finished or at their budget) as {cluster} job "
             f"{ids[0] if len(ids) == 1 else ', '.join(ids)}"
             + (f", at most {max_running} at once" if max_running else "")
         )
@@ -244,14 +293,17 @@ def parse_follow(text: str | None, spec) -> bool:
 def _live_runs(specs: list, runs_root: Path) -> dict[tuple[str, int], str]:
     """(name, seed) -> 'running as job N' for the runs of ``specs`` that a job still holds."""
     from dqn_core.run_folder import RunFolder
-    from jobs.status import job_info, live_state
+    from jobs.status import job_info, live_state, run_status
 
     out = {}
     for spec in specs:
-        info = job_info(RunFolder.of(runs_root, spec.name, spec.seed))
+        run = RunFolder.of(runs_root, spec.name, spec.seed)
+        info = job_info(run)
         state = live_state(info)
         if state is not None and info is not None:
-            out[(spec.name, spec.seed)] = f"{state.lower()} as job {info['job_id']}"
+            status = run_status(run)  # "queued" for a local task waiting for its slot
+            shown = status.state if status is not None and status.state != "unreadable" else state.lower()
+            out[(spec.name, spec.seed)] = f"{shown} as job {info['job_id']}"
     return out
 
 

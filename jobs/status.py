@@ -236,7 +236,7 @@ def _run_status(run: RunFolder) -> RunStatus | None:
     if live == "PENDING" and info is not None and info["cluster"] == "slurm":
         reason = slurm_reason(str(info["job_id"]))
         if reason:
-            error = f"pending: the scheduler says {reason}" + (
+            error = f"the scheduler says {reason}" + (
                 f" ({NEVER_RUNS[reason]})" if reason in NEVER_RUNS else ""
             )
     logs = Path(info["logs"]) if info else None

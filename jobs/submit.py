@@ -297,6 +297,23 @@ def check_cluster_fits(specs: list[ExperimentSpec], cluster: str, runs_root: Pat
         check_cluster_fit(spec, cluster, runs_root)
 
 
+def check_array_size(n_runs: int) -> None:
+    """SpecError when one array of ``n_runs`` tasks is more than the cluster takes
+    (``MaxArraySize`` of ``scontrol show config``: task indices 0..MaxArraySize-1), before
+    anything is written: sbatch would refuse it only after every run folder was."""
+    try:
+        out = subprocess.run(["scontrol", "show", "config"], capture_output=True, text=True, timeout=30)
+    except (OSError, subprocess.TimeoutExpired):
+        return
+    found = re.search(r"^MaxArraySize\s*=\s*(\d+)", out.stdout, re.MULTILINE)
+    if found and n_runs > int(found.group(1)) - 1:
+        most = int(found.group(1)) - 1
+        raise SpecError(
+            f"{n_runs} runs in one job array, but this cluster's MaxArraySize ({found.group(1)}) takes "
+            f"at most {most}; submit it in parts (fewer SEEDS or values: a resubmit skips what is done)"
+        )
+
+
 def local_slots(spec: ExperimentSpec) -> int:
     """How many runs of ``spec``'s size this machine trains at once: its usable cores over
     ``resources.cpus`` (at least one)."""

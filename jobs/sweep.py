@@ -161,9 +161,18 @@ def parse(text: str) -> list[tuple[str, list[str]]]:
     return out
 
 
+def _key_label(key: str) -> str:
+    """The usual keys' short labels; any other key is its whole path (``env.max_episode_steps``
+    -> ``env-max-episode-steps``): two keys never share a label (``evaluation.max_episode_steps``
+    is another field)."""
+    return KEY_LABELS[key] if key in KEY_LABELS else key.replace(".", "-").replace("_", "-")
+
+
 def _label(key: str, value: Any) -> str:
-    """``agent.learning_rate``, 2.5e-4 -> ``lr2.5e-4``; true/false -> ``ddqn-on``/``ddqn-off``."""
-    label = KEY_LABELS.get(key, key.rsplit(".", 1)[-1].replace("_", "-"))
+    """``agent.learning_rate``, 2.5e-4 -> ``lr2.5e-4``; true/false -> ``ddqn-on``/``ddqn-off``.
+    Not lower-cased: a value with capitals (``Foo``) breaks the name rules and gets a digest
+    name, so ``Foo`` and ``foo`` stay two cells."""
+    label = _key_label(key)
     if isinstance(value, bool):
         text = "on" if value else "off"
     elif isinstance(value, float):
@@ -174,7 +183,7 @@ def _label(key: str, value: Any) -> str:
         text = str(value)
     if label and (text[:1].isalpha() or isinstance(value, bool)):
         label += "-"
-    return f"{label}{text}".lower()
+    return f"{label}{text}"
 
 
 def _float_text(value: float) -> str:
@@ -204,7 +213,7 @@ def variant_name(experiment: str, cell: list[tuple[str, Any]]) -> str:
 def sweep_name(experiment: str, keys: list[str]) -> str:
     """``image-50k-buffer`` over the learning rate and n -> ``image-50k-buffer.sweep-lr-n``:
     values added later keep the sweep (and add cells to it)."""
-    labels = [KEY_LABELS.get(k) or k.rsplit(".", 1)[-1].replace("_", "-") for k in keys]
+    labels = [_key_label(k) or k.replace(".", "-").replace("_", "-") for k in keys]
     name = f"{experiment}.sweep-{'-'.join(labels)}".lower()
     if len(name) <= NAME_MAX_CHARS and re.fullmatch(NAME_PATTERN, name):
         return name
@@ -254,8 +263,16 @@ def _at(spec: ExperimentSpec, dotted: str) -> Any:
     return node
 
 
+MAX_RUNS = 10_000  # cells x seeds of one submission: one array, a status table read in seconds
+
+
 def specs(sweep: Sweep, overrides: list[str], seeds: list[int | None]) -> list[ExperimentSpec]:
     """Every (cell, seed) spec, named by its variant; cell-major, as the status lists them."""
+    if len(sweep.cells) * len(seeds) > MAX_RUNS:
+        raise SpecError(
+            f"SWEEP x SEEDS: {len(sweep.cells)} cells x {len(seeds)} seeds = {len(sweep.cells) * len(seeds)} "
+            f"runs, more than {MAX_RUNS} in one submission; submit it in parts (fewer values or SEEDS)"
+        )
     out = []
     for cell in sweep.cells:
         for seed in seeds:

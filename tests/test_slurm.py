@@ -287,3 +287,18 @@ def test_evaluation_follows_training_in_jobs_of_its_own_and_redoes_a_killed_one(
     assert len(eval_jobs) >= 3 and job_id(run) not in eval_jobs  # jobs of their own
     status = make("status", f"RUNS={runs}").stdout
     assert "@3000" in status and "waiting" not in status, status
+
+
+def test_a_sweep_larger_than_one_array_is_refused_before_anything_is_written(tmp_path):
+    """Audit: 11 cells x 100 seeds reached sbatch after every run folder was written, and its
+    refusal blamed resources.*; the cluster's MaxArraySize is asked first."""
+    limit = subprocess.run(["scontrol", "show", "config"], capture_output=True, text=True).stdout
+    max_array = int(next(ln.split("=")[1] for ln in limit.splitlines() if ln.startswith("MaxArraySize")))
+    seeds = max_array // 10 + 1  # 11 cells of that many seeds: more than one array holds
+    values = ",".join(str(500 + 10 * k) for k in range(11))
+    out = make(
+        "submit", "EXP=smoke-ram", "CLUSTER=slurm", f"RUNS={tmp_path / 'runs'}", f"SEEDS=0-{seeds - 1}",
+        f"SWEEP=schedule.target_update_every={values}", timeout=300,
+    )  # fmt: skip
+    assert out.returncode != 0 and f"MaxArraySize ({max_array})" in out.stderr, out.stdout + out.stderr
+    assert "Traceback" not in out.stderr and not (tmp_path / "runs").exists()

@@ -171,3 +171,49 @@ def test_float_labels_read_back_exactly_so_no_two_values_share_a_name():
     assert len(set(labels)) == 200 and [float(x) for x in labels] == values
     s = sw.expand("smoke-ram", "agent.learning_rate=" + ",".join(f"{v:.6g}" for v in values), [])
     assert len({c.name for c in s.cells}) == 200
+
+
+@pytest.mark.unit
+def test_two_keys_with_one_last_part_are_two_names_and_capitals_stay_apart():
+    """Audit: env.max_episode_steps and evaluation.max_episode_steps were both labelled
+    max-episode-steps (one run folder for two grids); Foo and foo were one cell."""
+    a = sw.expand("smoke-ram", "env.max_episode_steps=500,400", [])
+    b = sw.expand("smoke-ram", "evaluation.max_episode_steps=500,400", [])
+    assert a.name != b.name and not {c.name for c in a.cells} & {c.name for c in b.cells}
+    cells = sw.expand("smoke-ram", "resources.account=Foo,foo", []).cells
+    assert len({c.name for c in cells}) == 2
+
+
+@pytest.mark.unit
+def test_cells_times_seeds_is_capped_before_any_spec_is_built():
+    s = sw.expand("smoke-ram", "agent.learning_rate=" + ",".join(f"{k + 1}e-4" for k in range(100)), [])
+    with pytest.raises(SpecError, match=r"100 cells x 101 seeds = 10100 runs, more than 10000"):
+        sw.specs(s, [], list(range(101)))
+
+
+def test_two_submits_of_one_sweep_at_once_submit_it_once(tmp_path):
+    """Audit: two submits of one sweep at the same instant both found its runs idle and both
+    submitted; the sweep's submit lock makes the second see the first's jobs."""
+    runs = tmp_path / "runs"
+    argv = [sys.executable, "-m", "jobs", "submit", "--exp", "smoke-ram", "--runs", str(runs),
+            "--results", str(tmp_path / "results"), "--cluster", "local", "--seeds", "0",
+            "--sweep", "agent.gamma=0.99,0.9", "--max-running", "1",
+            "--overrides", "schedule.total_steps=200000 checkpoint.dense_until_steps=200000"]  # fmt: skip
+    procs = [
+        subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        for _ in "ab"
+    ]
+    outs = [p.communicate(timeout=180) for p in procs]
+    try:
+        assert all(p.returncode == 0 for p in procs), outs
+        submitted = [o for o, _ in outs if "submitted sweep smoke-ram.sweep-gamma: 2 runs" in o]
+        left = [o for o, _ in outs if o.count("; left as it is") == 2]
+        assert len(submitted) == 1 and len(left) == 1, outs
+        ledger_lines = (runs / "smoke-ram.gamma0.9" / "seed-0" / "attempts.jsonl").read_text().splitlines()
+        submits = [r for r in map(json.loads, ledger_lines) if r["event"] == "submit"]
+        assert len(submits) == 1
+    finally:
+        subprocess.run(
+            [sys.executable, "-m", "jobs", "cancel", "--runs", str(runs), "--sweep", "smoke-ram.sweep-gamma"],
+            cwd=ROOT, capture_output=True, timeout=300,
+        )  # fmt: skip
