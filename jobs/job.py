@@ -69,8 +69,11 @@ class TrainingJob:
         warned, terminated = threading.Event(), threading.Event()
         forward = _intercept_warning_signal(warned)
         _checkpoint_on_sigterm(warned, terminated)
-        env = submitit.JobEnvironment()
-        if env.activated() and env.cluster == "local":
+        try:
+            env: submitit.JobEnvironment | None = submitit.JobEnvironment()
+        except RuntimeError:  # called outside any submitit job (a test, one's own script)
+            env = None
+        if env is not None and env.activated() and env.cluster == "local":
             _log_a_kill_of_this_process()
         run = RunFolder.of(self.runs_root, self.spec.name, self.spec.seed)
         try:
@@ -304,11 +307,11 @@ def _checkpoint_on_sigterm(warned: threading.Event, terminated: threading.Event)
     signal.signal(signal.SIGTERM, on_term)
 
 
-def _claim_job_json(run: RunFolder, env: submitit.JobEnvironment) -> None:
+def _claim_job_json(run: RunFolder, env: submitit.JobEnvironment | None) -> None:
     """The attempt that holds the run folder's lock is the one ``job.json`` names: two submits
     of one run at the same instant both wrote it, and the one that loses the lock exits, so
     status and cancel must know the winner (they knew whichever submit wrote last)."""
-    if not env.activated() or env.cluster not in ("local", "slurm"):
+    if env is None or not env.activated() or env.cluster not in ("local", "slurm"):
         return
     try:
         info = json.loads(run.job_path.read_text())
