@@ -141,7 +141,7 @@ def test_a_local_sweep_trains_is_evaluated_as_it_goes_and_resumes_cell_by_cell(t
     assert line.split()[:6] == ["smoke-ram.lr5e-4", "1", "1", "0", "0", "0"] and "(1 seeds)" in line
     # the same sweep again: nothing to do; a value added: only its cell
     again = _submit(runs, results, "agent.learning_rate=1e-3,5e-4")
-    assert again.returncode == 0 and "nothing to submit (2 finished)" in again.stdout, again.stdout
+    assert again.returncode == 0 and "nothing to submit (2 finished or at their budget)" in again.stdout, again.stdout
     before = {
         p: p.stat().st_mtime_ns
         for p in runs.rglob("*")
@@ -149,7 +149,7 @@ def test_a_local_sweep_trains_is_evaluated_as_it_goes_and_resumes_cell_by_cell(t
     }
     more = _submit(runs, results, "agent.learning_rate=1e-3,5e-4,2e-4", "--follow", "0")
     assert more.returncode == 0, more.stdout + more.stderr
-    assert "1 runs (1 of 3 cells x 1 seeds; 2 already finished)" in more.stdout
+    assert "1 runs (1 of 3 cells x 1 seeds; 2 finished or at their budget)" in more.stdout
     assert (runs / "smoke-ram.lr2e-4" / "seed-0" / "checkpoints" / "step-0000003000").is_dir()
     assert {p: p.stat().st_mtime_ns for p in before} == before  # no finished run folder touched
     # a cell's folder holding other science is refused, naming the field, nothing submitted
