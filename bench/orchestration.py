@@ -54,10 +54,18 @@ def bench_status(tmp: Path, n_runs: int) -> dict[str, Any]:
         (dest / "spec.json").unlink()  # a link shared with the template: replace, never edit
         (dest / "spec.json").write_text(json.dumps(data))
     startup_s, _ = _run([sys.executable, "-m", "jobs", "status", "--runs", str(one)])
+    # the first status hashes each finished run's final checkpoint whole (and remembers it by
+    # its files' stat signature); every later one only stats them
+    cold_s, _ = _run([sys.executable, "-m", "jobs", "status", "--runs", str(many)])
     wall_s, out = _run([sys.executable, "-m", "jobs", "status", "--runs", str(many)])
     lines = [ln for ln in out.stdout.splitlines() if " finished " in ln]
     assert out.returncode == 0 and len(lines) == n_runs, (out.stdout[-500:], out.stderr[-500:])
-    return {"runs": n_runs, "status_wall_s": wall_s, "status_one_run_wall_s": startup_s}
+    return {
+        "runs": n_runs,
+        "status_wall_s": wall_s,
+        "status_first_wall_s": cold_s,
+        "status_one_run_wall_s": startup_s,
+    }
 
 
 def _slurm_up() -> bool:
@@ -105,7 +113,8 @@ def main() -> int:
     result["sweep_submit"] = bench_sweep_submit(tmp, cells_list) if _slurm_up() else None
     s = result["status"]
     print(f"make status over {s['runs']} run folders: {s['status_wall_s']:.2f} s "
-          f"(over one: {s['status_one_run_wall_s']:.2f} s: the start-up)")  # fmt: skip
+          f"(the first time, hashing each final checkpoint: {s['status_first_wall_s']:.2f} s; "
+          f"over one run: {s['status_one_run_wall_s']:.2f} s, the start-up)")  # fmt: skip
     for row in result["sweep_submit"] or []:
         print(
             f"sweep {row['cells']} cells x 5 seeds ({row['runs']} runs): "

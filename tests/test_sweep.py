@@ -141,7 +141,8 @@ def test_a_local_sweep_trains_is_evaluated_as_it_goes_and_resumes_cell_by_cell(t
     assert line.split()[:6] == ["smoke-ram.lr5e-4", "1", "1", "0", "0", "0"] and "(1 seeds)" in line
     # the same sweep again: nothing to do; a value added: only its cell
     again = _submit(runs, results, "agent.learning_rate=1e-3,5e-4")
-    assert again.returncode == 0 and "nothing to submit (2 finished or at their budget)" in again.stdout, again.stdout
+    assert again.returncode == 0, again.stdout + again.stderr
+    assert "nothing to submit (2 finished or at their budget)" in again.stdout, again.stdout
     before = {
         p: p.stat().st_mtime_ns
         for p in runs.rglob("*")
