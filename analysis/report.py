@@ -353,11 +353,15 @@ def _improvement(name: str, table: pa.Table, rows: list[int], experiments: list[
             cells = [f'<th class="text">{_e(x)}</th>']
             for y in exps:
                 i = at.get((x, y))
-                cells.append(
-                    "<td>-</td>"
-                    if i is None
-                    else f"<td>{_with_ci(i, data[i], 'probability_of_improvement', 'ci_low', 'ci_high')}</td>"
-                )
+                if i is None:
+                    cells.append("<td>-</td>")
+                    continue
+                r = data[i]
+                shown = _with_ci(i, r, "probability_of_improvement", "ci_low", "ci_high")
+                seeds = (r.get("n_seeds_x"), r.get("n_seeds_y"))
+                if 1 in seeds:  # one run against one run: no interval, and labelled so
+                    shown += f' <span class="note">({_e(seeds[0])} vs {_e(seeds[1])} seed, no CI)</span>'
+                cells.append(f"<td>{shown}</td>")
             lines.append("<tr>" + "".join(cells) + "</tr>")
         lines.append("</tbody></table>")
         out += lines
