@@ -102,8 +102,14 @@ def runs_root_of(text: str, writable: bool = False, name: str = "RUNS", example:
     if not writable:
         return root
     try:
-        root.mkdir(parents=True, exist_ok=True)
-        created.append(Path(tempfile.mkdtemp(prefix=".runs-probe-", dir=root)))
+        for tries_left in (2, 1, 0):  # another submit's probe may remove the folder meanwhile
+            root.mkdir(parents=True, exist_ok=True)
+            try:
+                created.append(Path(tempfile.mkdtemp(prefix=".runs-probe-", dir=root)))
+                break
+            except FileNotFoundError:
+                if not tries_left:
+                    raise
     except OSError as e:
         raise SpecError(
             f"{name}={_shown(text)}: no folder can be made or written there "

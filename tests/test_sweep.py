@@ -146,7 +146,7 @@ def test_a_local_sweep_trains_is_evaluated_as_it_goes_and_resumes_cell_by_cell(t
     before = {
         p: p.stat().st_mtime_ns
         for p in runs.rglob("*")
-        if p.is_file() and "lr2e-4" not in str(p) and not {"logs", "array-logs"} & set(p.parts)
+        if p.is_file() and "lr2e-4" not in str(p) and not {"logs", "smoke-ram.sweep-lr"} & set(p.parts)
     }
     more = _submit(runs, results, "agent.learning_rate=1e-3,5e-4,2e-4", "--follow", "0")
     assert more.returncode == 0, more.stdout + more.stderr
