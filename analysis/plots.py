@@ -19,6 +19,13 @@ DQN_SCORE = LITERATURE["DQN"]
 X_AXES = {"steps": ("checkpoint_step", "agent steps"), "lives": ("training_lives", "training lives")}
 
 
+def _save(fig: plt.Figure, path: Path) -> None:
+    """Every plot is written the same way: tight, 110 dpi, and its figure closed."""
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def _reference_lines(ax: plt.Axes, top: float) -> None:
     """Random and human always; DQN's 385.5 only when the curve comes near enough for it to
     not flatten everything else."""
@@ -62,9 +69,7 @@ def learning_curves(summary: pa.Table, experiment: str, out_dir: Path) -> list[P
         )
         ax.legend(fontsize=8)
         path = out_dir / f"learning-curve-{experiment}-by-{axis}.png"
-        fig.tight_layout()
-        fig.savefig(path, dpi=110)
-        plt.close(fig)
+        _save(fig, path)
         paths.append(path)
     return paths
 
@@ -84,9 +89,7 @@ def comparison_curves(summary: pa.Table, experiments: list[str], by: str, out_di
     ax.legend(fontsize=8)
     out_dir.mkdir(parents=True, exist_ok=True)
     path = out_dir / f"compare-{'-vs-'.join(experiments)}-by-{by}.png"
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _save(fig, path)
     return path
 
 
@@ -126,9 +129,7 @@ def aggregate_curves(matched: pa.Table, experiments: list[str], by: str, out_dir
     ax.legend(fontsize=8)
     out_dir.mkdir(parents=True, exist_ok=True)
     path = out_dir / f"aggregate-{_exps_name(experiments)}-by-{by}.png"
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _save(fig, path)
     return path
 
 
@@ -165,9 +166,7 @@ def performance_profile_plot(
     ax.legend(fontsize=8)
     out_dir.mkdir(parents=True, exist_ok=True)
     path = out_dir / profile_name(list(scores), by, budget)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _save(fig, path)
     return path
 
 
@@ -178,7 +177,5 @@ def q_values_plot(q_values: np.ndarray, action_names: list[str], title: str, pat
     ax.set(xlabel="agent step in the episode", ylabel="Q-value", title=title)
     ax.legend(fontsize=8)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    _save(fig, path)
     return path

@@ -550,22 +550,22 @@ def _evaluated(exp: str, summary: pa.Table) -> str:
     return _table(f"evaluated-{exp}", pa.Table.from_pylist(picked), labels=SHORT)
 
 
-def _gallery(paths: list[str]) -> str:
-    figures = [
-        f'<figure><a href="{_href(p)}"><img src="{_href(p)}" alt="{_e(Path(p).name)}"></a>'
-        f"<figcaption>{_e(Path(p).name)}</figcaption></figure>"
-        for p in paths
-    ]
-    return '<div class="gallery">' + "".join(figures) + "</div>"
-
-
-def _videos(paths: list[str]) -> str:
+def _figures(paths: list[str], media: str) -> str:
+    """A gallery of ``media`` (``{src}``/``{alt}`` filled per file), each with its file name."""
     items = [
-        f'<figure><video controls muted preload="auto" playsinline src="{_href(p)}"></video>'
+        f"<figure>{media.format(src=_href(p), alt=_e(Path(p).name))}"
         f"<figcaption>{_e(Path(p).name)}</figcaption></figure>"
         for p in paths
     ]
     return '<div class="gallery">' + "".join(items) + "</div>"
+
+
+def _gallery(paths: list[str]) -> str:
+    return _figures(paths, '<a href="{src}"><img src="{src}" alt="{alt}"></a>')
+
+
+def _videos(paths: list[str]) -> str:
+    return _figures(paths, '<video controls muted preload="auto" playsinline src="{src}"></video>')
 
 
 def _across_section(
