@@ -305,6 +305,30 @@ def cmd_videos(args: argparse.Namespace) -> int:
     return _bad_runs(bad)
 
 
+def _partial(text: str) -> bool:
+    """``PARTIAL``: 1 publishes runs not finished or not fully evaluated, labelled partial."""
+    from dqn_core.spec import shown
+
+    if text.strip() in ("", "0"):
+        return False
+    if text.strip() == "1":
+        return True
+    raise UsageError(f"PARTIAL={shown(text)}: expected 1 (publish unfinished runs, labelled partial) or 0")
+
+
+def _keep(text: str) -> list[str]:
+    """``KEEP``: experiments of the earlier publication at PUBLISHED to keep as they are, or all."""
+    from dqn_core.spec import shown
+
+    names = text.split()
+    if "all" in names and len(names) > 1:
+        raise UsageError(f"KEEP={shown(text)}: 'all' or experiment names, not both")
+    for name in names:
+        if name != "all":
+            _exp(argparse.Namespace(exp=name, runs=""))
+    return names
+
+
 def cmd_publish(args: argparse.Namespace) -> int:
     from analysis.publish import publish
 
@@ -313,6 +337,7 @@ def cmd_publish(args: argparse.Namespace) -> int:
         raise UsageError('EXPS is required, e.g. EXPS="image-50k-buffer ram-50k-buffer"')
     for exp in experiments:
         _exp(argparse.Namespace(exp=exp, runs=args.runs))
+    partial, keep = _partial(args.partial), _keep(args.keep)
     if not args.out:
         raise UsageError("PUBLISHED is empty: name the folder to publish into (default results/published)")
     _folder(args.runs, "RUNS", "runs")
@@ -322,7 +347,10 @@ def cmd_publish(args: argparse.Namespace) -> int:
         raise UsageError(f"PUBLISHED={args.out!r} must differ from RESULTS")
     try:
         stat = _stat(args)
-        done = publish(Path(args.runs), Path(args.results), experiments, out, _protocol(args), stat=stat)
+        done = publish(
+            Path(args.runs), Path(args.results), experiments, out, _protocol(args), stat=stat,
+            partial=partial, keep=keep,
+        )  # fmt: skip
     except LookupError as e:
         raise UsageError(str(e)) from None
     for note in done.notes:
@@ -374,7 +402,6 @@ def _refresh_compare(results: Path, args: argparse.Namespace) -> None:
             compare(results, experiments, by, protocol.protocol_id, stat=_stat(args))
     except LookupError as e:
         print(f"warning: the compare tables were not rebuilt: {e}", file=sys.stderr)
-
 
 
 def _for_sweep(args: argparse.Namespace) -> int:
@@ -434,6 +461,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--results", default="results")
     p.add_argument("--out", default="results/published")
     p.add_argument("--stat", default="iqm")
+    p.add_argument("--partial", default="", help="1: publish runs not finished, labelled partial")
+    p.add_argument("--keep", default="", help="experiments of the earlier publication to keep, or all")
     _protocol_args(p)
     p.set_defaults(fn=cmd_publish)
     p = sub.add_parser("report")

@@ -14,6 +14,7 @@ shown, so a reader (or a test) can check the page against the Parquet.
 from __future__ import annotations
 
 import html
+import json
 import math
 import os
 import re
@@ -59,6 +60,8 @@ details{margin:0 0 1em}summary{cursor:pointer;color:#57606a;font-size:.85em}
 details.budget>summary{font-weight:600;color:#1b1f24;font-size:1em}
 table.data td.text{text-align:left}
 table.data td.state-finished,table.data td.state-published{color:#1a7f37}
+table.data td.state-partial{color:#9a6700;font-weight:600}
+.partial{border:2px solid #d4a72c;background:#fff8c5;padding:.5em 1em;margin:1em 0}
 table.data td.state-failed,table.data td.state-lost,table.data td.state-unreadable{color:#cf222e}
 .gallery{display:flex;flex-wrap:wrap;gap:1em;align-items:flex-start}
 figure{margin:0;max-width:460px}figure img{max-width:100%;height:auto;border:1px solid #d0d7de}
@@ -82,11 +85,13 @@ def write_report(
     runs_root: Path | None,
     experiments: list[str] | None,
     title: str = DEFAULT_TITLE,
+    partial_runs: list[str] | None = None,
 ) -> Path:
     """Write ``RESULTS/report/index.html`` (whole, by a rename) and return its path.
 
     ``experiments`` empty or None: every experiment in RESULTS/summary. Raises LookupError (a
-    user's mistake; nothing written) when the summary holds none, or not one of them."""
+    user's mistake; nothing written) when the summary holds none, or not one of them.
+    ``partial_runs``: the runs a publication holds unfinished (None: as its mark says)."""
     results_root = Path(results_root)
     summary = tables.read(results_root, "summary")
     known = sorted(set(summary["experiment"].to_pylist())) if summary.num_rows else []
@@ -103,6 +108,7 @@ def write_report(
     body = [
         f"<h1>{_e(title)}</h1>",
         _meta(runs_root, summary, experiments),
+        _partial_banner(results_root, partial_runs),
         _nav(groups),
     ]
     shown: dict[str, set[int]] = {}
@@ -163,7 +169,8 @@ def _groups(runs_root: Path | None, experiments: list[str]) -> dict[str, list[st
     return out
 
 
-def _media(results_root: Path, exp: str) -> _Media:
+def media_of(results_root: Path, exp: str) -> _Media:
+    """What RESULTS holds of ``exp``: its learning curves, Q-value plots, each seed's best video."""
     media = _Media()
     plots = results_root / "plots"
     names = sorted(p.name for p in plots.glob("*.png")) if plots.is_dir() else []
@@ -477,7 +484,7 @@ def _experiment_section(exp: str, summary: pa.Table, results_root: Path, runs_ro
     out.append(_status(exp, runs_root))
     out.append("<h4>Evaluated checkpoints (newest of each seed)</h4>")
     out.append(_evaluated(exp, summary))
-    media = _media(results_root, exp)
+    media = media_of(results_root, exp)
     if media.curves or media.q_values:
         out.append("<h4>Learning curves and Q-values</h4>")
         out.append(_gallery([*media.curves, *media.q_values]))
@@ -510,7 +517,17 @@ def _status(exp: str, runs_root: Path | None) -> str:
             published = not any((run.root / name).exists() for name in _SUBMITTED)
             state = PUBLISHED_WEIGHTS if published and s.state != "unreadable" else s.state
             row = {"seed": s.seed, "state": state, "total_steps": s.total_steps}
-            if published:  # weights exported by make publish: no training or evaluation record
+            if published:  # weights exported by make publish: its training.json, when it wrote one
+                trained = _training(run.root)
+                if trained is not None:
+                    complete = trained.get("complete") is True
+                    row["state"] = PUBLISHED_WEIGHTS if complete else f"partial ({trained.get('state')})"
+                    row["total_steps"] = trained.get("target_steps")
+                    row["trained_steps"] = trained.get("trained_steps")
+                    row["not_evaluated"] = len(trained.get("not_evaluated_steps") or [])
+                    if not complete:
+                        why = _partial_reason(trained)
+                        errors.append(f"seed {s.seed}: published before it finished: {why}")
                 row["exported_checkpoint"] = s.newest_checkpoint
             else:
                 row |= {
@@ -529,6 +546,39 @@ def _status(exp: str, runs_root: Path | None) -> str:
     out = [_table(f"status-{exp}", table, css={"state": "state-"})] if table is not None else []
     out += [f'<p class="note">{_e(line)}</p>' for line in errors]
     return "\n".join(out) or '<p class="note">No readable run folders.</p>'
+
+
+def _training(run_root: Path) -> dict | None:
+    """A published run's ``training.json`` (how far it had trained when published), or None."""
+    try:
+        record = json.loads((run_root / "training.json").read_text())
+    except (OSError, ValueError):
+        return None
+    return record if isinstance(record, dict) else None
+
+
+def _partial_reason(record: dict) -> str:
+    from analysis.publish import why_partial
+
+    return why_partial(record)
+
+
+def _partial_banner(results_root: Path, partial: list[str] | None) -> str:
+    """A publication holding runs that had not finished: said first, in words, never hidden."""
+    if partial is None:
+        try:
+            marker = json.loads((results_root / PUBLICATION_MARKER).read_text())
+        except (OSError, ValueError):
+            marker = None
+        partial = marker.get("partial") if isinstance(marker, dict) else None
+    if not partial or not isinstance(partial, list):
+        return ""
+    items = "".join(f"<li>{_e(line)}</li>" for line in partial)
+    return (
+        f'<div class="partial" data-partial="{len(partial)}"><b>Partial publication:</b> {len(partial)} '
+        "run(s) had not finished training or evaluation when this was published (make publish "
+        f"PARTIAL=1); their numbers are not final.<ul>{items}</ul></div>"
+    )
 
 
 def _evaluated(exp: str, summary: pa.Table) -> str:

@@ -262,6 +262,12 @@ def test_publish_gathers_a_results_root_that_re_evaluates_from_its_own_weights(r
         (["compare", "--exps", "smoke-ram", "--by", "weeks"], "BY='weeks': choose one of"),
         (["publish", "--exps", ""], "EXPS is required"),
         (["publish", "--exps", "nope"], "no runs of 'nope'"),
+        (["publish", "--exps", "smoke-ram", "--partial", "yes"], "PARTIAL='yes': expected 1"),
+        (
+            ["publish", "--exps", "smoke-ram", "--keep", "all smoke-ram"],
+            "'all' or experiment names, not both",
+        ),
+        (["publish", "--exps", "smoke-ram", "--keep", "../x"], "EXP='../x': expected an experiment name"),
     ],
 )
 def test_analysis_cli_bad_input_is_one_message_and_exit_2(tmp_path, capsys, argv, expected):
@@ -389,3 +395,99 @@ def test_publish_of_real_results_into_a_foreign_folder_touches_nothing(runs, tmp
         publish(runs, results, ["smoke-ram"], out, PROTOCOL)
     assert [p.name for p in out.rglob("*")] == ["runs-of-a-colleague", "notes.txt"]
     assert not list(tmp_path.glob(".tmp-*")) and not list(tmp_path.glob(".old-*"))
+
+
+def test_publish_refuses_an_unfinished_run_unless_partial_and_then_says_so(runs, tmp_path):
+    """A run still short of its target, or with a committed checkpoint not evaluated, was
+    published like a finished one (the page said "published weights"). Now it is refused,
+    nothing written, naming the run and why; PARTIAL publishes it with the reason on the page."""
+    import json
+
+    short = tmp_path / "runs"
+    shutil.copytree(runs, short)
+    shutil.rmtree(short / "smoke-ram" / "seed-0" / "checkpoints" / "step-0000003000")
+    results, out = tmp_path / "results", tmp_path / "published"
+    analyze(short, results, "smoke-ram", None, PROTOCOL)
+    with pytest.raises(LookupError, match=r"smoke-ram seed 0: not submitted, 2,000 of 3,000 steps"):
+        publish(short, results, ["smoke-ram"], out, PROTOCOL)
+    assert not out.exists() and not list(tmp_path.glob(".tmp-*"))
+    # the whole run trained, one checkpoint's rows gone: "not evaluated" is named
+    whole = tmp_path / "whole-results"
+    analyze(runs, whole, "smoke-ram", None, PROTOCOL)
+    (gone,) = (whole / "summary").rglob("ckpt-0000001000-*.parquet")
+    gone.unlink()
+    with pytest.raises(LookupError, match=r"checkpoint\(s\) 1,000 not evaluated"):
+        publish(runs, whole, ["smoke-ram"], out, PROTOCOL)
+    assert not out.exists()
+
+    done = publish(short, results, ["smoke-ram"], out, PROTOCOL, partial=True)
+    assert any("PARTIAL" in n for n in done.notes)
+    marker = json.loads((out / ".publication.json").read_text())
+    assert marker["partial"] == ["smoke-ram seed 0: not submitted, 2,000 of 3,000 steps"]
+    record = json.loads((out / "runs" / "smoke-ram" / "seed-0" / "training.json").read_text())
+    assert (record["complete"], record["trained_steps"], record["target_steps"]) == (False, 2000, 3000)
+    page = (out / "report" / "index.html").read_text()
+    assert (
+        'data-partial="1"' in page and "partial (not submitted)" in page and "published weights" not in page
+    )
+    # a finished run fully evaluated: complete, no banner
+    analyze(runs, tmp_path / "all", "smoke-ram", None, PROTOCOL)
+    publish(runs, tmp_path / "all", ["smoke-ram"], out, PROTOCOL)
+    record = json.loads((out / "runs" / "smoke-ram" / "seed-0" / "training.json").read_text())
+    assert (record["complete"], record["state"], record["not_evaluated_steps"]) == (True, "finished", [])
+    assert json.loads((out / ".publication.json").read_text())["partial"] == []
+    assert "data-partial" not in (out / "report" / "index.html").read_text()
+
+
+def test_publish_keeps_an_earlier_publications_experiments_whose_runs_are_gone(runs, tmp_path):
+    """Publishing a new sweep replaced the whole publication, so the experiments whose run
+    folders were gone (published sessions before) were deleted with it. KEEP carries them over,
+    rows, weights, plots and videos unchanged, and the tables compare them with the new ones."""
+    import json
+
+    results, out = tmp_path / "results", tmp_path / "published"
+    analyze(runs, results, "smoke-ram", None, PROTOCOL)
+    publish(runs, results, ["smoke-ram"], out, PROTOCOL)
+    before = {
+        p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file() and "smoke-ram" in str(p)
+    }
+    before = {
+        k: v
+        for k, v in before.items()
+        if k.parts[0] in ("summary", "episodes", "runs", "videos") and k.name != ".verified.json"  # a cache
+    }
+    # a second experiment, in run folders of its own; the first one's run folders are gone
+    other = tmp_path / "other-runs"
+    shutil.copytree(runs / "smoke-ram", other / "smoke-ram-b")
+    spec_path = other / "smoke-ram-b" / "seed-0" / "spec.json"
+    spec_path.write_text(json.dumps({**json.loads(spec_path.read_text()), "name": "smoke-ram-b"}))
+    analyze(other, results, "smoke-ram-b", None, PROTOCOL)
+
+    for keep, why in ((["nope"], "not in the publication"), (["smoke-ram-b"], "not in the publication")):
+        with pytest.raises(LookupError, match=why):
+            publish(other, results, ["smoke-ram-b"], out, PROTOCOL, keep=keep)
+    with pytest.raises(LookupError, match="also published now"):
+        publish(runs, results, ["smoke-ram"], out, PROTOCOL, keep=["smoke-ram"])
+    with pytest.raises(LookupError, match="evaluated under protocol"):
+        other_protocol = Protocol(episodes=2, max_episode_steps=500, parallel_games=2)
+        publish(other, results, ["smoke-ram-b"], out, other_protocol, keep=["all"])
+    with pytest.raises(LookupError, match="needs an earlier publication"):
+        publish(other, results, ["smoke-ram-b"], tmp_path / "new", PROTOCOL, keep=["all"])
+    assert {
+        p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.relative_to(out) in before
+    } == before
+
+    done = publish(other, results, ["smoke-ram-b"], out, PROTOCOL, keep=["all"])
+    assert "smoke-ram: kept from the earlier publication as it was" in done.notes
+    after = {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.relative_to(out) in before}
+    assert after == before  # rows, weights, training record and video byte for byte
+    assert json.loads((out / ".publication.json").read_text())["experiments"] == ["smoke-ram-b", "smoke-ram"]
+    assert set(tables.read(out, "summary")["experiment"].to_pylist()) == {"smoke-ram", "smoke-ram-b"}
+    by_steps = pq.read_table(out / "compare" / "by-steps.parquet")
+    assert set(by_steps["experiment"].to_pylist()) >= {"smoke-ram", "smoke-ram-b"}
+    page = (out / "report" / "index.html").read_text()
+    assert 'id="s-exp-smoke-ram"' in page and 'id="s-exp-smoke-ram-b"' in page
+    assert any(p.name.startswith("q-values-smoke-ram-seed-0-") for p in (out / "plots").glob("*.png"))
+    # published again without KEEP: the contract stays, what is not named is not there
+    publish(other, results, ["smoke-ram-b"], out, PROTOCOL)
+    assert not (out / "runs" / "smoke-ram").exists()

@@ -254,7 +254,7 @@ def test_status_shows_why_a_slurm_job_is_pending(tmp_path):
         tmp_path,
         # status reads the whole queue once (%i %T %r); single-job queries as before
         squeue='case "$*" in *%i*) echo "77 PENDING PartitionConfig";; *%r*) echo PartitionConfig;; '
-        '*) echo PENDING;; esac',
+        "*) echo PENDING;; esac",
     )
     hand_run(tmp_path, cluster="slurm", job_id="77", logs="x")
     out = jobs_cli("status", "--runs", str(tmp_path / "runs"), env=env)

@@ -116,6 +116,7 @@ def test_a_local_sweep_trains_is_evaluated_as_it_goes_and_resumes_cell_by_cell(t
         ]
         recorded = json.loads((run / "evaluation.json").read_text())
         assert recorded == {"results": str(results.resolve()), "follow": True}
+
     # one at a time: the second run started after the first ended
     def first(cell: str, event: str) -> float:
         records = map(json.loads, (runs / cell / "seed-0" / "attempts.jsonl").read_text().splitlines())
