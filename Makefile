@@ -30,10 +30,11 @@ MAX_RUNNING ?=
 EVAL_FOLLOW ?=
 PARTIAL ?=
 KEEP ?=
+DROP ?=
 
 # User values reach the commands as environment variables ("$$VAR"), never pasted into the
 # shell line: a quote, $ or ; in OVERRIDES is text for the spec parser, not shell syntax.
-export EXP SEED SEEDS OVERRIDES CLUSTER RUNS RESULTS EPISODES EXPS BY STAT PROFILE_AT MAX_EPISODE_STEPS PUBLISHED SWEEP MAX_RUNNING EVAL_FOLLOW PARTIAL KEEP
+export EXP SEED SEEDS OVERRIDES CLUSTER RUNS RESULTS EPISODES EXPS BY STAT PROFILE_AT MAX_EPISODE_STEPS PUBLISHED SWEEP MAX_RUNNING EVAL_FOLLOW PARTIAL KEEP DROP
 WAIT_FLAG := $(if $(filter 1 yes true,$(WAIT)),--wait)
 RUN_ARGS := --runs "$$RUNS" $(if $(EXP),--exp "$$EXP") $(if $(SEED),--seed "$$SEED")
 
@@ -43,7 +44,7 @@ help:
 	@echo "make submit EXP=<experiment> [SEED=n | SEEDS=0-4] [OVERRIDES='a.b=v ...'] [CLUSTER=auto|local|slurm|debug] [WAIT=1] [RUNS=runs/]"
 	@echo "make status | make logs EXP=.. SEED=.. | make cancel EXP=.. [SEED=..]"
 	@echo "make analyze EXP=.. | make compare EXPS='a b' [BY=lives|steps|hours] [STAT=iqm|mean] | make videos EXP=.."
-	@echo "make publish EXPS='a b' | SWEEP=<name> [PUBLISHED=results/published] [KEEP=all|'a b'] [PARTIAL=1]"
+	@echo "make publish EXPS='a b' | SWEEP=<name> [PUBLISHED=results/published] [KEEP=all|'a b'] [DROP=all|'a b'] [PARTIAL=1]"
 	@echo "make report [RESULTS=results] [RUNS=runs] [EXPS='a b'] (RESULTS/report/index.html: one page, opens from disk)"
 	@echo "make test | make test-unit (the quick tier) | make lint | make slurm-up | make bench"
 
@@ -98,7 +99,7 @@ videos: venv
 
 publish: venv
 	@$(PY) -m analysis publish --exps "$$EXPS" --sweep "$$SWEEP" --runs "$$RUNS" --results "$$RESULTS" --out "$$PUBLISHED" --stat "$$STAT" \
-		--partial "$$PARTIAL" --keep "$$KEEP" \
+		--partial "$$PARTIAL" --keep "$$KEEP" --drop "$$DROP" \
 		--episodes "$$EPISODES" $(if $(MAX_EPISODE_STEPS),--max-episode-steps "$$MAX_EPISODE_STEPS")
 
 # RUNS left at its default and absent (a fresh clone, a copied RESULTS): a report without run status

@@ -309,23 +309,30 @@ def _partial(text: str) -> bool:
     """``PARTIAL``: 1 publishes runs not finished or not fully evaluated, labelled partial."""
     from dqn_core.spec import shown
 
-    if text.strip() in ("", "0"):
+    value = text.strip().lower()
+    if value in ("", "0", "no", "false"):
         return False
-    if text.strip() == "1":
+    if value in ("1", "yes", "true"):
         return True
     raise UsageError(f"PARTIAL={shown(text)}: expected 1 (publish unfinished runs, labelled partial) or 0")
 
 
-def _keep(text: str) -> list[str]:
-    """``KEEP``: experiments of the earlier publication at PUBLISHED to keep as they are, or all."""
+def _names(variable: str, text: str) -> list[str]:
+    """``KEEP`` / ``DROP``: experiments of the earlier publication at PUBLISHED, or ``all``."""
+    import re
+
     from dqn_core.spec import shown
+    from jobs.spec import NAME_MAX_CHARS, NAME_PATTERN
 
     names = text.split()
     if "all" in names and len(names) > 1:
-        raise UsageError(f"KEEP={shown(text)}: 'all' or experiment names, not both")
+        raise UsageError(f"{variable}={shown(text)}: 'all' or experiment names, not both")
     for name in names:
-        if name != "all":
-            _exp(argparse.Namespace(exp=name, runs=""))
+        if not re.fullmatch(NAME_PATTERN, name) or len(name) > NAME_MAX_CHARS:
+            raise UsageError(
+                f"{variable}={shown(text)}: {shown(name)} is not an experiment name (lower-case letters, "
+                "digits, '.', '_', '-'); expected 'all' or the names of experiments in the publication"
+            )
     return names
 
 
@@ -337,7 +344,7 @@ def cmd_publish(args: argparse.Namespace) -> int:
         raise UsageError('EXPS is required, e.g. EXPS="image-50k-buffer ram-50k-buffer"')
     for exp in experiments:
         _exp(argparse.Namespace(exp=exp, runs=args.runs))
-    partial, keep = _partial(args.partial), _keep(args.keep)
+    partial, keep, drop = _partial(args.partial), _names("KEEP", args.keep), _names("DROP", args.drop)
     if not args.out:
         raise UsageError("PUBLISHED is empty: name the folder to publish into (default results/published)")
     _folder(args.runs, "RUNS", "runs")
@@ -349,7 +356,7 @@ def cmd_publish(args: argparse.Namespace) -> int:
         stat = _stat(args)
         done = publish(
             Path(args.runs), Path(args.results), experiments, out, _protocol(args), stat=stat,
-            partial=partial, keep=keep,
+            partial=partial, keep=keep, drop=drop,
         )  # fmt: skip
     except LookupError as e:
         raise UsageError(str(e)) from None
@@ -463,6 +470,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--stat", default="iqm")
     p.add_argument("--partial", default="", help="1: publish runs not finished, labelled partial")
     p.add_argument("--keep", default="", help="experiments of the earlier publication to keep, or all")
+    p.add_argument("--drop", default="", help="experiments of the earlier publication to delete, or all")
     _protocol_args(p)
     p.set_defaults(fn=cmd_publish)
     p = sub.add_parser("report")

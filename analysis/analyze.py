@@ -52,6 +52,18 @@ def spec_of(run: RunFolder) -> ExperimentSpec:
         raise UnreadableSpec(f"{run.spec_path} is empty, torn or not a valid spec ({why})") from None
 
 
+def evaluable(spec: ExperimentSpec, folder: Path) -> tuple[ck.Checkpoint | None, str]:
+    """(the checkpoint, "") when analyze evaluates it, else (None, why it never will): it
+    fails verification, or it is a RAM agent trained with the old actions (no LEFT)."""
+    try:
+        c = ck.verify(folder)
+    except ck.CheckpointError as e:
+        return None, f"fails verification ({e})"
+    if spec.env.observation == "ram" and ck.load_state(c).get("action_map") != ACTION_MAP:
+        return None, "trained with the old RAM actions (no LEFT)"
+    return c, ""
+
+
 def checkpoint_keys(spec: ExperimentSpec, c: ck.Checkpoint, protocol: Protocol) -> dict[str, object]:
     counters = ck.load_state(c)["counters"]
     return {
@@ -120,14 +132,9 @@ def analyze(
             continue
         todo = []
         for d in sorted(ck.committed_dirs(run.checkpoints), key=lambda p: p.name):
-            try:
-                c = ck.verify(d)
-            except ck.CheckpointError as e:
-                log.warning("skipping checkpoint that fails verification: %s", e)
-                report.skipped_bad += 1
-                continue
-            if spec.env.observation == "ram" and ck.load_state(c).get("action_map") != ACTION_MAP:
-                log.warning("skipping %s: trained with the old RAM actions (no LEFT)", c.path)
+            c, why = evaluable(spec, d)
+            if c is None:
+                log.warning("skipping %s: %s", d, why)
                 report.skipped_bad += 1
                 continue
             summary_path = tables.partition_dir(

@@ -15,6 +15,7 @@ Experiments of an earlier publication whose run folders are gone can be kept (``
 
 from __future__ import annotations
 
+import fcntl
 import json
 import logging
 import os
@@ -22,6 +23,7 @@ import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any, TypedDict
 
 import pyarrow as pa
 import pyarrow.compute as pc
@@ -45,7 +47,6 @@ MARKER = ".publication.json"
 # In each published run folder: how far the run had trained, and what of it was evaluated, when
 # it was published (the report's run table reads it).
 TRAINING = "training.json"
-COMPLETE_STATES = ("finished", "budget")  # jobs.status: trained to total_steps or to budget_steps
 
 
 @dataclass
@@ -87,76 +88,149 @@ def _verified_as_measured(run: RunFolder, step: int, sha256: str) -> ck.Checkpoi
     return c if c.manifest["files"]["model.pt"]["sha256"] == sha256 else None
 
 
-def training_record(run: RunFolder, evaluated_steps: set[int]) -> dict[str, object]:
-    """How far ``run`` had trained and which of its committed checkpoints are not evaluated
-    (``evaluated_steps``: those with summary rows under the protocol being published). A run
-    exported by an earlier publish carries the record it was published with."""
-    from jobs.status import run_status  # the run folder's truth, as make status reads it
+class TrainingRecord(TypedDict):
+    """A published run's ``training.json``: how far it had trained when it was published."""
 
-    earlier = run.root / TRAINING
-    if earlier.is_file() and not (run.root / "job.json").exists():
-        try:
-            record = json.loads(earlier.read_text())
-        except (OSError, ValueError):
-            record = None
-        if isinstance(record, dict) and isinstance(record.get("complete"), bool):
-            return record
+    state: str  # make status's state then ("finished", "budget", "running", ...)
+    newest_checkpoint_step: int  # the newest committed checkpoint that verifies (0: none)
+    target_steps: int  # schedule.total_steps, or resources.budget_steps when that is lower
+    checkpoints_committed: int
+    not_evaluated_steps: list[int]  # evaluable, but no row under this protocol with its weights
+    unevaluable_steps: list[int]  # fail verification (or old RAM actions): never evaluated
+    error: str | None  # what make status said was wrong, if anything
+    complete: bool
+    published_at: str
+
+
+_RECORD_TYPES = {
+    "state": str, "newest_checkpoint_step": int, "target_steps": int, "checkpoints_committed": int,
+    "not_evaluated_steps": list, "unevaluable_steps": list, "complete": bool, "published_at": str,
+}  # fmt: skip
+
+
+def read_record(path: Path) -> TrainingRecord | None:
+    """``training.json`` when it holds a record of the right shape, else None (a torn or
+    hand-edited file is not trusted: the caller recomputes or says it is unknown)."""
+    try:
+        value = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    if not isinstance(value, dict):
+        return None
+    for key, kind in _RECORD_TYPES.items():
+        v = value.get(key)
+        if not isinstance(v, kind) or (kind is int and isinstance(v, bool)):
+            return None
+    steps = [*value["not_evaluated_steps"], *value["unevaluable_steps"]]
+    if not all(isinstance(x, int) and not isinstance(x, bool) for x in steps):
+        return None
+    if value.get("error") is not None and not isinstance(value["error"], str):
+        return None
+    return value  # type: ignore[return-value]
+
+
+def _exported(run: RunFolder) -> bool:
+    """A run folder that make publish exported (weights and spec), never submitted."""
+    return not any((run.root / name).exists() for name in ("job.json", "attempts.jsonl", "progress.json"))
+
+
+def training_record(run: RunFolder, spec: ExperimentSpec, rows: list[dict[str, Any]]) -> TrainingRecord:
+    """How far ``run`` had trained, and which of its committed checkpoints have no row in
+    ``rows`` (its summary rows under the protocol being published) with their own weights: a
+    row of an older checkpoint at the same step (a run resumed from before it) does not count.
+    A run exported by an earlier publish carries the record it was published with."""
+    from analysis.analyze import evaluable
+    from jobs.status import COMPLETE_STATES, run_status  # the run folder's truth, as make status reads it
+
+    now = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+    if _exported(run):
+        carried = read_record(run.root / TRAINING)
+        if carried is not None:
+            return carried
     s = run_status(run)
-    committed = {step for d in ck.committed_dirs(run.checkpoints) if (step := ck.step_of_name(d)) is not None}
-    missing = sorted(committed - evaluated_steps)
-    state = s.state if s is not None else "unreadable"
+    evaluated = {(r["checkpoint_step"], r["checkpoint_sha256"]) for r in rows}
+    committed, missing, unevaluable = 0, [], []
+    newest = 0
+    for d in ck.committed_dirs(run.checkpoints):
+        step = ck.step_of_name(d)
+        if step is None:
+            continue
+        committed += 1
+        c, _ = evaluable(spec, d)
+        if c is None:
+            unevaluable.append(step)
+            continue
+        newest = max(newest, step)
+        if (step, c.manifest["files"]["model.pt"]["sha256"]) not in evaluated:
+            missing.append(step)
+    if s is None or _exported(run):
+        state, target = "published weights, training state not recorded", 0
+        error = None
+    else:
+        state, target, error = s.state, s.total_steps, s.error
     return {
         "state": state,
-        "trained_steps": (s.newest_checkpoint or 0) if s is not None else 0,
-        "target_steps": s.total_steps if s is not None else 0,
-        "checkpoints_committed": len(committed),
-        "not_evaluated_steps": missing,
-        "complete": state in COMPLETE_STATES and not missing,
-        "published_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "newest_checkpoint_step": newest,
+        "target_steps": target,
+        "checkpoints_committed": committed,
+        "not_evaluated_steps": sorted(missing),
+        "unevaluable_steps": sorted(unevaluable),
+        "error": error,
+        "complete": state in COMPLETE_STATES and newest >= target > 0 and not missing and bool(rows),
+        "published_at": now,
     }
 
 
-def why_partial(record: dict[str, object]) -> str:
+def why_partial(record: TrainingRecord, evaluated_any: bool = True) -> str:
     """One line: what makes a run's record partial."""
+    from jobs.status import COMPLETE_STATES
+
+    newest, target = record["newest_checkpoint_step"], record["target_steps"]
     parts = []
-    if record.get("state") not in COMPLETE_STATES:
+    if record["state"] not in COMPLETE_STATES and newest == 0:
+        return f"{record['state']}, no checkpoint yet (target {target:,} steps)"
+    if record["state"] not in COMPLETE_STATES:
+        parts.append(f"{record['state']}, newest checkpoint {newest:,} of {target:,} steps")
+    elif newest < target:
         parts.append(
-            f"{record.get('state')}, {record.get('trained_steps'):,} of {record.get('target_steps'):,} steps"
+            f"{record['state']}, but the newest checkpoint that verifies is {newest:,} of {target:,} steps"
         )
-    missing = record.get("not_evaluated_steps") or []
-    if missing:
-        steps = ", ".join(f"{m:,}" for m in missing[:6]) + (" ..." if len(missing) > 6 else "")  # type: ignore[index]
-        parts.append(f"checkpoint(s) {steps} not evaluated")
+    if not evaluated_any:
+        parts.append("nothing evaluated under this protocol (evaluation follows training, or make analyze)")
+    elif record["not_evaluated_steps"]:
+        missing = record["not_evaluated_steps"]
+        steps = ", ".join(f"{m:,}" for m in missing[:6]) + (" ..." if len(missing) > 6 else "")
+        parts.append(f"checkpoint(s) {steps} not evaluated under this protocol")
+    if record["error"]:
+        parts.append(record["error"][:200])
     return "; ".join(parts)
 
 
-def _rows(run: RunFolder, results: Path, protocol: Protocol) -> tuple[ExperimentSpec, list[Path], list[dict]]:
-    spec = ExperimentSpec.model_validate(json.loads(run.spec_path.read_text()))
-    summaries = _evaluated(results, "summary", spec, protocol)
-    return spec, summaries, pq.read_table(summaries).to_pylist() if summaries else []
+@dataclass
+class _Planned:
+    """One run to publish, read once: what it is, its rows, how far it trained."""
+
+    run: RunFolder
+    spec: ExperimentSpec
+    summaries: list[Path]
+    rows: list[dict[str, Any]]
+    record: TrainingRecord
 
 
-def publish_run(
-    run: RunFolder,
-    results: Path,
-    out_root: Path,
-    protocol: Protocol,
-    out: Published,
-    record: dict[str, object],
-) -> None:
-    spec, summaries, rows = _rows(run, results, protocol)
-    if not summaries:
-        raise LookupError(
-            f"{spec.name} seed {spec.seed}: nothing evaluated under {results} with this protocol; "
-            "run make analyze first"
-        )
+def publish_run(planned: _Planned, results: Path, build: Path, protocol: Protocol, out: Published) -> None:
+    """Copy one run's rows into the publication being built in ``build``, export its newest
+    evaluated weights with its spec (and variant) and training record, and render its best
+    episode and Q-values (Atari runs)."""
+    run, spec, summaries, rows, record = (
+        planned.run, planned.spec, planned.summaries, planned.rows, planned.record,
+    )  # fmt: skip
     for src in summaries:
-        _copy(src, tables.partition_dir(out_root, "summary", spec.name, spec.seed) / src.name, out)
+        _copy(src, tables.partition_dir(build, "summary", spec.name, spec.seed) / src.name, out)
     episodes = _evaluated(results, "episodes", spec, protocol)
     size = sum(p.stat().st_size for p in episodes)
     if size <= EPISODES_MAX_BYTES:
         for src in episodes:
-            _copy(src, tables.partition_dir(out_root, "episodes", spec.name, spec.seed) / src.name, out)
+            _copy(src, tables.partition_dir(build, "episodes", spec.name, spec.seed) / src.name, out)
     else:
         out.notes.append(f"{spec.name} seed {spec.seed}: episodes ({size / 2**20:.1f} MiB) left out")
 
@@ -178,7 +252,12 @@ def publish_run(
     )
     best = best_row["checkpoint_step"]
 
-    published_run = RunFolder.of(out_root / "runs", spec.name, spec.seed)
+    if record["complete"] and newest != record["newest_checkpoint_step"]:  # changed since it was read
+        raise LookupError(
+            f"{spec.name} seed {spec.seed}: its newest checkpoint changed while publishing "
+            f"({record['newest_checkpoint_step']:,} read, {newest:,} now verifies); publish again"
+        )
+    published_run = RunFolder.of(build / "runs", spec.name, spec.seed)
     exported = ck.export_weights(held[newest], published_run.checkpoint_dir(newest))
     _copy(run.spec_path, published_run.spec_path, out)
     if run.variant_path.is_file():  # a sweep's variant: the page groups the sweep by it
@@ -189,9 +268,9 @@ def publish_run(
     if spec.env.observation in ACTION_NAMES:  # Atari runs: the best episode, seen and its Q-values
         row = best_and_median(results, spec, best, protocol)["best"]
         name = f"best-{spec.name}-seed-{spec.seed}-step-{best:010d}-reward-{row['reward']:.0f}.mp4"
-        out.files.append(render_episode(spec, protocol, row, out_root / "videos" / name))
+        out.files.append(render_episode(spec, protocol, row, build / "videos" / name))
         weights = ck.load_torch(held[best], "model")
-        out.files.append(q_values_for_checkpoint(results, spec, best, protocol, weights, out_root / "plots"))
+        out.files.append(q_values_for_checkpoint(results, spec, best, protocol, weights, build / "plots"))
 
 
 def publish(
@@ -203,45 +282,84 @@ def publish(
     stat: str = "iqm",
     partial: bool = False,
     keep: list[str] | None = None,
+    drop: list[str] | None = None,
 ) -> Published:
     """Publish every run of ``experiments`` found under ``runs_root`` and evaluated in
-    ``results`` into ``out_root``, built aside and swapped in whole (nothing of an earlier
-    publication stays but the experiments named in ``keep``: no other protocol's rows, no
-    experiment left out this time). A run that is not finished (or at its budget) with every
-    committed checkpoint evaluated is refused unless ``partial``. Raises LookupError (a user's
-    mistake; nothing written) when one has no runs or no evaluations, or is refused."""
+    ``results`` into ``out_root``, built aside and swapped in whole: nothing of an earlier
+    publication stays but the experiments ``keep`` names (``["all"]``: every one), and one of
+    its experiments neither published again, kept nor named in ``drop`` refuses the publish
+    (it may be the only copy left). A run is refused unless it is finished (or at its budget)
+    with every committed checkpoint evaluated, or ``partial`` (then it is labelled). Raises
+    LookupError (a user's mistake; nothing written) when one has no runs or no evaluations,
+    or is refused."""
     runs_root, out_root = runs_root.resolve(), out_root.resolve()
     exported = out_root / "runs"
     if exported == runs_root or runs_root in exported.parents or exported in runs_root.parents:
         raise LookupError(f"PUBLISHED={out_root} would put its runs/ in or over RUNS={runs_root}")
     refuse_foreign_target(out_root, runs_root, results.resolve())
-    kept = kept_experiments(out_root, experiments, keep or [], protocol)
-    plan, left_out = _plan(runs_root, results, experiments, protocol, partial)
-    build = out_root.with_name(f".tmp-{out_root.name}-{os.getpid()}")
-    shutil.rmtree(build, ignore_errors=True)
-    partial_runs = [
-        f"{run.experiment} seed {run.seed}: {why_partial(r)}" for run, r in plan if not r["complete"]
-    ]
-    partial_runs += left_out
+    out_root.parent.mkdir(parents=True, exist_ok=True)
+    # one publish beside another at a time (the folder holding PUBLISHED, locked, writes nothing):
+    # two would build aside and swap over each other
+    fd = os.open(out_root.parent, os.O_RDONLY)
     try:
-        out = _publish_into(plan, results, experiments, kept, out_root, build, protocol, stat, partial_runs)
-        out.notes += left_out
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise LookupError(
+                f"another make publish beside PUBLISHED={out_root} is running; try again after it"
+            ) from None
+        earlier = _earlier(out_root)
+        kept = kept_experiments(out_root, earlier, experiments, keep or [], drop or [], protocol)
+        plan, left_out = _plan(runs_root, results, experiments, protocol, partial)
+        published = list(dict.fromkeys(p.spec.name for p in plan))
+        partial_runs = [
+            {"experiment": p.spec.name, "seed": p.spec.seed, "why": why_partial(p.record)}
+            for p in plan
+            if not p.record["complete"]
+        ]
+        partial_runs += left_out
+        partial_runs += [e for e in _partial_entries(earlier) if e["experiment"] in kept]
+        return _build_and_swap(
+            plan, results, published, kept, out_root, protocol, stat, partial_runs, left_out
+        )
+    finally:
+        os.close(fd)  # and with it the lock
+
+
+def _build_and_swap(
+    plan: list[_Planned],
+    results: Path,
+    published: list[str],
+    kept: list[str],
+    out_root: Path,
+    protocol: Protocol,
+    stat: str,
+    partial_runs: list[dict[str, Any]],
+    left_out: list[dict[str, Any]],
+) -> Published:
+    build = out_root.with_name(f".tmp-{out_root.name}-{os.getpid()}")
+    old = out_root.with_name(f".old-{out_root.name}-{os.getpid()}")
+    shutil.rmtree(build, ignore_errors=True)
+    try:
+        out = _publish_into(plan, results, published, kept, out_root, build, protocol, stat, partial_runs)
+        out.notes += [f"{e['experiment']} seed {e['seed']}: {e['why']}" for e in left_out]
         marker = {
             "kind": "publication",
-            "experiments": experiments + kept,
+            "experiments": published + kept,
             "protocol_id": protocol.protocol_id,
             "partial": partial_runs,  # runs published before they finished (PARTIAL=1), and why
             "kept": kept,
         }
         (build / MARKER).write_text(json.dumps(marker, indent=1) + "\n")
-        old = out_root.with_name(f".old-{out_root.name}-{os.getpid()}")
         if out_root.exists():
             out_root.rename(old)
         build.rename(out_root)
-        shutil.rmtree(old, ignore_errors=True)
     except BaseException:
+        if old.exists() and not out_root.exists():
+            old.rename(out_root)  # the earlier publication back in its place
         shutil.rmtree(build, ignore_errors=True)
         raise
+    shutil.rmtree(old, ignore_errors=True)
     out.root = out_root
     out.files = [out_root / f.relative_to(build) for f in out.files]
     return out
@@ -272,32 +390,37 @@ def refuse_foreign_target(out_root: Path, runs_root: Path, results: Path) -> Non
 
 def _plan(
     runs_root: Path, results: Path, experiments: list[str], protocol: Protocol, partial: bool
-) -> tuple[list[tuple[RunFolder, dict[str, object]]], list[str]]:
-    """Every run to publish with its training record, checked before anything is built: all
-    of them complete, or ``partial`` (then a run with nothing evaluated is left out: the
-    second list names them)."""
-    plan, refused = [], []
-    left_out = []
+) -> tuple[list[_Planned], list[dict[str, Any]]]:
+    """Every run to publish, read once and checked before anything is built: all of them
+    complete, or ``partial``; then a run with nothing evaluated (or an unreadable spec) is left
+    out, and the second list names each (an experiment with none left is not published)."""
+    from analysis.analyze import UnreadableSpec, spec_of
+
+    plan: list[_Planned] = []
+    refused: list[str] = []
+    left_out: list[dict[str, Any]] = []
     for experiment in experiments:
         runs = runs_of(runs_root, experiment, None)
         if not runs:
             raise LookupError(f"no runs of {experiment!r} under {runs_root}")
         for run in runs:
-            spec, summaries, rows = _rows(run, results, protocol)
-            if not summaries and not partial:
-                raise LookupError(
-                    f"{spec.name} seed {spec.seed}: nothing evaluated under {results} with this protocol; "
-                    "run make analyze first"
-                )
-            record = training_record(run, {int(r["checkpoint_step"]) for r in rows})
-            if not summaries:
-                left_out.append(
-                    f"{spec.name} seed {spec.seed}: {record['state']}, nothing evaluated: left out"
-                )
+            try:
+                spec = spec_of(run)
+            except UnreadableSpec as e:
+                refused.append(str(e))
+                left_out.append({"experiment": experiment, "seed": run.seed, "why": f"left out: {e}"})
+                continue
+            summaries = _evaluated(results, "summary", spec, protocol)
+            rows = pq.read_table(summaries).to_pylist() if summaries else []
+            record = training_record(run, spec, rows)
+            if not rows:
+                why = why_partial(record, evaluated_any=False)
+                refused.append(f"{spec.name} seed {spec.seed}: {why}")
+                left_out.append({"experiment": spec.name, "seed": spec.seed, "why": f"left out: {why}"})
                 continue
             if not record["complete"]:
                 refused.append(f"{spec.name} seed {spec.seed}: {why_partial(record)}")
-            plan.append((run, record))
+            plan.append(_Planned(run, spec, summaries, rows, record))
     if refused and not partial:
         raise LookupError(
             f"{len(refused)} run(s) not finished or not fully evaluated, so nothing was published "
@@ -311,42 +434,69 @@ def _plan(
     return plan, left_out
 
 
-def kept_experiments(
-    out_root: Path, experiments: list[str], keep: list[str], protocol: Protocol
-) -> list[str]:
-    """The experiments of the earlier publication at ``out_root`` that ``keep`` names (``all``:
-    every one not published again now), checked: LookupError when there is no earlier
-    publication, one is not in it or is also published from RUNS, or it was evaluated under
-    another protocol (their rows would not compare)."""
-    if not keep:
-        return []
+def _earlier(out_root: Path) -> dict[str, Any]:
+    """The mark of the publication at ``out_root`` ({} when none, or when it is unreadable)."""
     try:
-        earlier = json.loads((out_root / MARKER).read_text())
+        value = json.loads((out_root / MARKER).read_text())
     except (OSError, ValueError):
-        raise LookupError(f"KEEP needs an earlier publication at PUBLISHED={out_root} (none there)") from None
-    there = [e for e in earlier.get("experiments", []) if isinstance(e, str)]
-    if earlier.get("protocol_id") != protocol.protocol_id:
+        return {}
+    return value if isinstance(value, dict) else {}
+
+
+def _partial_entries(marker: dict[str, Any]) -> list[dict[str, Any]]:
+    entries = marker.get("partial")
+    if not isinstance(entries, list):
+        return []
+    return [e for e in entries if isinstance(e, dict) and isinstance(e.get("experiment"), str)]
+
+
+def kept_experiments(
+    out_root: Path,
+    earlier: dict[str, Any],
+    experiments: list[str],
+    keep: list[str],
+    drop: list[str],
+    protocol: Protocol,
+) -> list[str]:
+    """The experiments of the earlier publication (``earlier``, its mark) that ``keep`` names
+    (``all``: every one not published again now), checked: LookupError when one is not in it,
+    is also published from RUNS, or was evaluated under another protocol (its rows would not
+    compare), and when one of it would be lost unnamed (neither published, kept nor dropped)."""
+    listed = earlier.get("experiments")
+    there = [e for e in listed if isinstance(e, str)] if isinstance(listed, list) else []
+    for name, names in (("KEEP", keep), ("DROP", drop)):
+        unknown = [e for e in names if e != "all" and e not in there]
+        if unknown:
+            raise LookupError(
+                f"{name}: not in the publication at {out_root}: {', '.join(unknown)}; "
+                f"it holds: {', '.join(there) or 'nothing (no earlier publication)'}"
+            )
+        both = [e for e in names if e in experiments]
+        if both:
+            raise LookupError(f"{name}: {', '.join(both)} also published now from RUNS: name each once")
+    both = [e for e in keep if e in drop]
+    if both:
+        raise LookupError(f"KEEP and DROP both name {', '.join(both)}")
+    kept = [e for e in there if e not in experiments] if keep == ["all"] else list(dict.fromkeys(keep))
+    lost = [e for e in there if e not in experiments and e not in kept and e not in drop]
+    if lost and drop != ["all"]:
+        raise LookupError(
+            f"the publication at {out_root} holds {', '.join(lost)}, not named now: publishing replaces "
+            "the folder whole, so they would be deleted (their run folders may be gone). KEEP=all keeps "
+            "them as they are; DROP='...' (or DROP=all) deletes them. Nothing was touched"
+        )
+    if kept and earlier.get("protocol_id") != protocol.protocol_id:
         raise LookupError(
             f"KEEP: the publication at {out_root} was evaluated under protocol {earlier.get('protocol_id')}, "
             f"this one under {protocol.protocol_id} (EPISODES, MAX_EPISODE_STEPS): its rows would not compare"
         )
-    if keep == ["all"]:
-        return [e for e in there if e not in experiments]
-    unknown = [e for e in keep if e not in there]
-    if unknown:
-        raise LookupError(
-            f"KEEP: not in the publication at {out_root}: {', '.join(unknown)}; "
-            f"it holds: {', '.join(there) or 'none'}"
-        )
-    both = [e for e in keep if e in experiments]
-    if both:
-        raise LookupError(f"KEEP: {', '.join(both)} also published now from RUNS: name each once")
-    return list(dict.fromkeys(keep))
+    return kept
 
 
 def _carry(earlier: Path, build: Path, experiment: str, out: Published) -> None:
     """Copy one experiment of an earlier publication into the one being built, unchanged: its
-    summary and episode rows, its exported runs, its learning curves, Q-value plots and videos."""
+    summary and episode rows, its exported runs, its learning curves, Q-value plots and each
+    run's best-episode video (what the page shows of it)."""
     from analysis.report import media_of
 
     for rel in (
@@ -366,35 +516,38 @@ def _carry(earlier: Path, build: Path, experiment: str, out: Published) -> None:
 
 
 def _publish_into(
-    plan: list[tuple[RunFolder, dict[str, object]]],
+    plan: list[_Planned],
     results: Path,
-    experiments: list[str],
+    published: list[str],
     kept: list[str],
     earlier: Path,
-    out_root: Path,
+    build: Path,
     protocol: Protocol,
     stat: str,
-    partial_runs: list[str],
+    partial_runs: list[dict[str, Any]],
 ) -> Published:
-    out = Published(out_root)
-    for run, record in plan:
-        publish_run(run, results, out_root, protocol, out, record)
-        if not record["complete"]:
-            out.notes.append(f"{run.experiment} seed {run.seed}: published as PARTIAL: {why_partial(record)}")
+    """Build the publication in ``build``: the runs of ``plan``, the experiments ``kept`` from
+    the one at ``earlier``, then the tables, plots and page over all of them."""
+    out = Published(build)
+    for planned in plan:
+        publish_run(planned, results, build, protocol, out)
+        if not planned.record["complete"]:
+            why = why_partial(planned.record)
+            out.notes.append(f"{planned.spec.name} seed {planned.spec.seed}: published as PARTIAL: {why}")
     for experiment in kept:
-        _carry(earlier, out_root, experiment, out)
-    everything = experiments + kept
-    summary = tables.read(out_root, "summary", protocol.protocol_id)
-    science.refuse_mixed(summary, everything, out_root)
-    for experiment in experiments:
+        _carry(earlier, build, experiment, out)
+    everything = published + kept
+    summary = tables.read(build, "summary", protocol.protocol_id)
+    science.refuse_mixed(summary, everything, build)
+    for experiment in published:
         mine = summary.filter(pc.equal(summary["experiment"], experiment))
-        out.files += plots.learning_curves(mine, experiment, out_root / "plots")
+        out.files += plots.learning_curves(mine, experiment, build / "plots")
     for by in BUDGETS:
-        compare(out_root, everything, by, protocol.protocol_id, stat=stat)
+        compare(build, everything, by, protocol.protocol_id, stat=stat)
     for by in plots.X_AXES:
-        out.files.append(plots.comparison_curves(summary, everything, by, out_root / "plots"))
-    out.files += sorted((out_root / "compare").glob("*"))
+        out.files.append(plots.comparison_curves(summary, everything, by, build / "plots"))
+    out.files += sorted((build / "compare").glob("*"))
     from analysis.report import write_report  # the publication's one page: report/index.html
 
-    out.files.append(write_report(out_root, out_root / "runs", everything, partial_runs=partial_runs))
+    out.files.append(write_report(build, build / "runs", everything, partial_runs=partial_runs))
     return out

@@ -21,12 +21,16 @@ import re
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 from urllib.parse import quote
 
 import pyarrow as pa
 import pyarrow.parquet as pq
 
 from analysis import tables
+
+if TYPE_CHECKING:
+    from analysis.publish import TrainingRecord
 
 REPORT_DIR = "report"
 PAGE = "index.html"
@@ -85,7 +89,7 @@ def write_report(
     runs_root: Path | None,
     experiments: list[str] | None,
     title: str = DEFAULT_TITLE,
-    partial_runs: list[str] | None = None,
+    partial_runs: list[dict[str, Any]] | None = None,
 ) -> Path:
     """Write ``RESULTS/report/index.html`` (whole, by a rename) and return its path.
 
@@ -518,13 +522,13 @@ def _status(exp: str, runs_root: Path | None) -> str:
             state = PUBLISHED_WEIGHTS if published and s.state != "unreadable" else s.state
             row = {"seed": s.seed, "state": state, "total_steps": s.total_steps}
             if published:  # weights exported by make publish: its training.json, when it wrote one
-                trained = _training(run.root)
+                trained = _training(run.root) if s.state != "unreadable" else None
                 if trained is not None:
-                    complete = trained.get("complete") is True
-                    row["state"] = PUBLISHED_WEIGHTS if complete else f"partial ({trained.get('state')})"
-                    row["total_steps"] = trained.get("target_steps")
-                    row["trained_steps"] = trained.get("trained_steps")
-                    row["not_evaluated"] = len(trained.get("not_evaluated_steps") or [])
+                    complete = trained["complete"]
+                    row["state"] = PUBLISHED_WEIGHTS if complete else f"partial ({trained['state']})"
+                    row["total_steps"] = trained["target_steps"]
+                    row["trained_steps"] = trained["newest_checkpoint_step"]
+                    row["not_evaluated"] = len(trained["not_evaluated_steps"])
                     if not complete:
                         why = _partial_reason(trained)
                         errors.append(f"seed {s.seed}: published before it finished: {why}")
@@ -548,32 +552,33 @@ def _status(exp: str, runs_root: Path | None) -> str:
     return "\n".join(out) or '<p class="note">No readable run folders.</p>'
 
 
-def _training(run_root: Path) -> dict | None:
+def _training(run_root: Path) -> TrainingRecord | None:
     """A published run's ``training.json`` (how far it had trained when published), or None."""
-    try:
-        record = json.loads((run_root / "training.json").read_text())
-    except (OSError, ValueError):
-        return None
-    return record if isinstance(record, dict) else None
+    from analysis.publish import TRAINING, read_record
+
+    return read_record(run_root / TRAINING)
 
 
-def _partial_reason(record: dict) -> str:
+def _partial_reason(record: TrainingRecord) -> str:
     from analysis.publish import why_partial
 
     return why_partial(record)
 
 
-def _partial_banner(results_root: Path, partial: list[str] | None) -> str:
+def _partial_banner(results_root: Path, partial: list[dict[str, Any]] | None) -> str:
     """A publication holding runs that had not finished: said first, in words, never hidden."""
     if partial is None:
         try:
             marker = json.loads((results_root / PUBLICATION_MARKER).read_text())
         except (OSError, ValueError):
             marker = None
-        partial = marker.get("partial") if isinstance(marker, dict) else None
-    if not partial or not isinstance(partial, list):
+        entries = marker.get("partial") if isinstance(marker, dict) else None
+        partial = [e for e in entries if isinstance(e, dict)] if isinstance(entries, list) else []
+    if not partial:
         return ""
-    items = "".join(f"<li>{_e(line)}</li>" for line in partial)
+    items = "".join(
+        f"<li>{_e(e.get('experiment'))} seed {_e(e.get('seed'))}: {_e(e.get('why'))}</li>" for e in partial
+    )
     return (
         f'<div class="partial" data-partial="{len(partial)}"><b>Partial publication:</b> {len(partial)} '
         "run(s) had not finished training or evaluation when this was published (make publish "

@@ -25,6 +25,10 @@ from jobs import ledger
 log = logging.getLogger(__name__)
 
 
+# a run trained as far as it was asked: to schedule.total_steps, or to resources.budget_steps
+COMPLETE_STATES = ("finished", "budget")
+
+
 @dataclass(frozen=True)
 class RunStatus:
     experiment: str
@@ -368,7 +372,7 @@ def format_sweep_table(statuses: list[RunStatus], cells: list[str]) -> str:
         mine = [s for s in statuses if s.experiment == cell]
         count = {k: 0 for k in ("done", "running", "queued", "failed")}
         for s in mine:
-            if s.state in ("finished", "budget"):
+            if s.state in COMPLETE_STATES:
                 count["done"] += 1
             elif s.state in ("running", "requeued"):
                 count["running"] += 1

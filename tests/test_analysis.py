@@ -230,7 +230,7 @@ def test_publish_gathers_a_results_root_that_re_evaluates_from_its_own_weights(r
     assert analyze(out / "runs", out, "smoke-ram", None, PROTOCOL).evaluated == 0
     other = Protocol(episodes=2, max_episode_steps=500, parallel_games=2)
     assert analyze(out / "runs", tmp_path / "again", "smoke-ram", None, other).evaluated == 1
-    with pytest.raises(LookupError, match="run make analyze first"):
+    with pytest.raises(LookupError, match="nothing evaluated under this protocol"):
         publish(runs, tmp_path / "empty", ["smoke-ram"], tmp_path / "p2", PROTOCOL)
     # published again under another protocol: the folder holds that protocol's rows alone
     analyze(runs, results, "smoke-ram", None, other)
@@ -262,12 +262,16 @@ def test_publish_gathers_a_results_root_that_re_evaluates_from_its_own_weights(r
         (["compare", "--exps", "smoke-ram", "--by", "weeks"], "BY='weeks': choose one of"),
         (["publish", "--exps", ""], "EXPS is required"),
         (["publish", "--exps", "nope"], "no runs of 'nope'"),
-        (["publish", "--exps", "smoke-ram", "--partial", "yes"], "PARTIAL='yes': expected 1"),
+        (["publish", "--exps", "smoke-ram", "--partial", "maybe"], "PARTIAL='maybe': expected 1"),
         (
             ["publish", "--exps", "smoke-ram", "--keep", "all smoke-ram"],
             "'all' or experiment names, not both",
         ),
-        (["publish", "--exps", "smoke-ram", "--keep", "../x"], "EXP='../x': expected an experiment name"),
+        (
+            ["publish", "--exps", "smoke-ram", "--keep", "../x"],
+            "KEEP='../x': '../x' is not an experiment name",
+        ),
+        (["publish", "--exps", "smoke-ram", "--drop", "a all"], "DROP='a all': 'all' or experiment names"),
     ],
 )
 def test_analysis_cli_bad_input_is_one_message_and_exit_2(tmp_path, capsys, argv, expected):
@@ -408,24 +412,37 @@ def test_publish_refuses_an_unfinished_run_unless_partial_and_then_says_so(runs,
     shutil.rmtree(short / "smoke-ram" / "seed-0" / "checkpoints" / "step-0000003000")
     results, out = tmp_path / "results", tmp_path / "published"
     analyze(short, results, "smoke-ram", None, PROTOCOL)
-    with pytest.raises(LookupError, match=r"smoke-ram seed 0: not submitted, 2,000 of 3,000 steps"):
+    with pytest.raises(
+        LookupError, match=r"smoke-ram seed 0: not submitted, newest checkpoint 2,000 of 3,000 steps"
+    ):
         publish(short, results, ["smoke-ram"], out, PROTOCOL)
     assert not out.exists() and not list(tmp_path.glob(".tmp-*"))
-    # the whole run trained, one checkpoint's rows gone: "not evaluated" is named
+    # the whole run trained; one checkpoint's rows gone, another's measured other weights (a
+    # row of an older checkpoint at that step): both are "not evaluated"
     whole = tmp_path / "whole-results"
     analyze(runs, whole, "smoke-ram", None, PROTOCOL)
     (gone,) = (whole / "summary").rglob("ckpt-0000001000-*.parquet")
     gone.unlink()
-    with pytest.raises(LookupError, match=r"checkpoint\(s\) 1,000 not evaluated"):
+    (other_weights,) = (whole / "summary").rglob("ckpt-0000002000-*.parquet")
+    table = pq.read_table(other_weights)
+    sha = table.schema.get_field_index("checkpoint_sha256")
+    pq.write_table(table.set_column(sha, "checkpoint_sha256", [["0" * 64] * table.num_rows]), other_weights)
+    with pytest.raises(LookupError, match=r"checkpoint\(s\) 1,000, 2,000 not evaluated"):
         publish(runs, whole, ["smoke-ram"], out, PROTOCOL)
     assert not out.exists()
 
     done = publish(short, results, ["smoke-ram"], out, PROTOCOL, partial=True)
     assert any("PARTIAL" in n for n in done.notes)
     marker = json.loads((out / ".publication.json").read_text())
-    assert marker["partial"] == ["smoke-ram seed 0: not submitted, 2,000 of 3,000 steps"]
+    assert marker["partial"] == [
+        {"experiment": "smoke-ram", "seed": 0, "why": "not submitted, newest checkpoint 2,000 of 3,000 steps"}
+    ]
     record = json.loads((out / "runs" / "smoke-ram" / "seed-0" / "training.json").read_text())
-    assert (record["complete"], record["trained_steps"], record["target_steps"]) == (False, 2000, 3000)
+    assert (record["complete"], record["newest_checkpoint_step"], record["target_steps"]) == (
+        False,
+        2000,
+        3000,
+    )
     page = (out / "report" / "index.html").read_text()
     assert (
         'data-partial="1"' in page and "partial (not submitted)" in page and "published weights" not in page
@@ -471,8 +488,8 @@ def test_publish_keeps_an_earlier_publications_experiments_whose_runs_are_gone(r
     with pytest.raises(LookupError, match="evaluated under protocol"):
         other_protocol = Protocol(episodes=2, max_episode_steps=500, parallel_games=2)
         publish(other, results, ["smoke-ram-b"], out, other_protocol, keep=["all"])
-    with pytest.raises(LookupError, match="needs an earlier publication"):
-        publish(other, results, ["smoke-ram-b"], tmp_path / "new", PROTOCOL, keep=["all"])
+    with pytest.raises(LookupError, match=r"nothing \(no earlier publication\)"):
+        publish(other, results, ["smoke-ram-b"], tmp_path / "new", PROTOCOL, keep=["smoke-ram"])
     assert {
         p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.relative_to(out) in before
     } == before
@@ -488,6 +505,73 @@ def test_publish_keeps_an_earlier_publications_experiments_whose_runs_are_gone(r
     page = (out / "report" / "index.html").read_text()
     assert 'id="s-exp-smoke-ram"' in page and 'id="s-exp-smoke-ram-b"' in page
     assert any(p.name.startswith("q-values-smoke-ram-seed-0-") for p in (out / "plots").glob("*.png"))
-    # published again without KEEP: the contract stays, what is not named is not there
-    publish(other, results, ["smoke-ram-b"], out, PROTOCOL)
+    # published again naming neither: refused, since it may be the only copy; DROP deletes it
+    with pytest.raises(LookupError, match="holds smoke-ram, not named now"):
+        publish(other, results, ["smoke-ram-b"], out, PROTOCOL)
+    assert (out / "runs" / "smoke-ram").is_dir()
+    publish(other, results, ["smoke-ram-b"], out, PROTOCOL, drop=["smoke-ram"])
     assert not (out / "runs" / "smoke-ram").exists()
+    assert json.loads((out / ".publication.json").read_text())["experiments"] == ["smoke-ram-b"]
+
+
+@pytest.mark.unit
+def test_keep_and_drop_name_every_experiment_a_publish_would_delete():
+    """What KEEP and DROP accept, checked on the earlier publication's mark alone."""
+    from analysis.publish import kept_experiments
+
+    earlier = {"experiments": ["a", "a.lr1e-3", "b"], "protocol_id": PROTOCOL.protocol_id}
+    out = Path("/nowhere")
+
+    def kept(exps, keep=(), drop=(), mark=earlier, protocol=PROTOCOL):
+        return kept_experiments(out, mark, list(exps), list(keep), list(drop), protocol)
+
+    assert kept(["a", "a.lr1e-3", "b"]) == []  # all published again
+    assert kept(["c"], keep=["all"]) == ["a", "a.lr1e-3", "b"]
+    assert kept(["a"], keep=["a.lr1e-3"], drop=["b"]) == ["a.lr1e-3"]  # exact names, not prefixes
+    assert kept(["c"], drop=["all"]) == []
+    assert kept(["c"], keep=["all"], mark={}) == []  # no earlier publication: nothing to keep
+    for args, why in (
+        ((["c"],), r"holds a, a\.lr1e-3, b, not named now"),
+        ((["a"], ["a.lr1e-3"]), "holds b, not named now"),
+        ((["c"], ["x"]), "KEEP: not in the publication"),
+        ((["c"], [], ["x"]), "DROP: not in the publication"),
+        ((["a"], ["a"]), "KEEP: a also published now"),
+        ((["c"], ["a"], ["a"]), "KEEP and DROP both name a"),
+        ((["c"], ["a"], [], {"experiments": "abc"}), "KEEP: not in the publication"),  # not a list
+    ):
+        with pytest.raises(LookupError, match=why):
+            kept(*args)
+    other = Protocol(episodes=2, max_episode_steps=500, parallel_games=2)
+    with pytest.raises(LookupError, match="evaluated under protocol"):
+        kept(["c"], keep=["all"], protocol=other)
+    assert kept(["c"], drop=["all"], protocol=other) == []  # nothing kept: no rows to compare
+
+
+@pytest.mark.unit
+def test_a_training_record_of_the_wrong_shape_is_not_trusted(tmp_path):
+    """A torn or hand-edited training.json crashed publish and the page (None formatted as a
+    number); now it reads as no record."""
+    import json
+
+    from analysis.publish import read_record
+
+    good = {
+        "state": "budget", "newest_checkpoint_step": 300_000, "target_steps": 300_000,
+        "checkpoints_committed": 3, "not_evaluated_steps": [], "unevaluable_steps": [], "error": None,
+        "complete": True, "published_at": "2026-12-17T16:00:00Z",
+    }  # fmt: skip
+    path = tmp_path / "training.json"
+    path.write_text(json.dumps(good))
+    assert read_record(path) == good
+    for bad in (
+        {"complete": False},
+        {**good, "newest_checkpoint_step": None},
+        {**good, "target_steps": True},
+        {**good, "not_evaluated_steps": ["x"]},
+        {**good, "error": 3},
+        [good],
+    ):
+        path.write_text(json.dumps(bad))
+        assert read_record(path) is None, bad
+    path.write_text('{"state": "bud')
+    assert read_record(path) is None
