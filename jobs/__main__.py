@@ -257,8 +257,10 @@ def _submit_checked(args, sub, cluster, runs_root, results_root, specs, seeds, s
             f"{ids[0] if len(ids) == 1 else ', '.join(ids)}"
             + (f", at most {max_running} at once" if max_running else "")
         )
-        print(f"  run folders: {runs_root}/<variant>/seed-<n>/  ({', '.join(c.name for c in sweep.cells[:4])}"
-              f"{', ...' if len(sweep.cells) > 4 else ''})")
+        print(
+            f"  run folders: {runs_root}/<variant>/seed-<n>/  ({', '.join(c.name for c in sweep.cells[:4])}"
+            f"{', ...' if len(sweep.cells) > 4 else ''})"
+        )
         print(f"  status:      make status SWEEP={sweep.name}{runs_arg}")
     else:
         for s in submitted:
