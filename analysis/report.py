@@ -527,7 +527,7 @@ def _status(exp: str, runs_root: Path | None) -> str:
                     complete = trained["complete"]
                     row["state"] = PUBLISHED_WEIGHTS if complete else f"partial ({trained['state']})"
                     row["total_steps"] = trained["target_steps"]
-                    row["trained_steps"] = trained["newest_checkpoint_step"]
+                    row["newest_checkpoint"] = trained["newest_checkpoint_step"]
                     row["not_evaluated"] = len(trained["not_evaluated_steps"])
                     if not complete:
                         why = _partial_reason(trained)
