@@ -4,6 +4,7 @@ action along an episode (its Figure 4)."""
 
 from __future__ import annotations
 
+import hashlib
 from pathlib import Path
 
 import matplotlib
@@ -88,7 +89,7 @@ def comparison_curves(summary: pa.Table, experiments: list[str], by: str, out_di
     ax.set(xlabel=label, ylabel="mean evaluation reward", title="comparison")
     ax.legend(fontsize=8)
     out_dir.mkdir(parents=True, exist_ok=True)
-    path = out_dir / f"compare-{'-vs-'.join(experiments)}-by-{by}.png"
+    path = out_dir / f"compare-{_exps_name(experiments)}-by-{by}.png"
     _save(fig, path)
     return path
 
@@ -96,8 +97,16 @@ def comparison_curves(summary: pa.Table, experiments: list[str], by: str, out_di
 BUDGET_LABELS = {"steps": "agent steps", "lives": "training lives", "hours": "training hours"}
 
 
+EXPS_NAME_MAX_CHARS = 160  # a file name holds 255 bytes; the rest is the kind and the budget
+
+
 def _exps_name(experiments: list[str]) -> str:
-    return "-vs-".join(experiments)  # as comparison_curves names its file
+    """The experiments a plot compares, as its file name says them: every name, or for a
+    long list (a publication of many sweeps) how many and a digest of them."""
+    joined = "-vs-".join(experiments)
+    if len(joined) <= EXPS_NAME_MAX_CHARS:
+        return joined
+    return f"{len(experiments)}-experiments-{hashlib.sha256(joined.encode()).hexdigest()[:10]}"
 
 
 def aggregate_curves(matched: pa.Table, experiments: list[str], by: str, out_dir: Path) -> Path:

@@ -239,3 +239,17 @@ def test_cli_stat_is_checked(tmp_path, capsys):
     assert main([*argv, "--profile-at", "-3"]) == 2
     assert "PROFILE_AT='-3'" in capsys.readouterr().err
     assert not (tmp_path / "res").exists()
+
+
+@pytest.mark.unit
+def test_a_plot_over_many_experiments_gets_a_file_name_a_file_system_takes():
+    """A publication keeping several sweeps compared a dozen experiments in one plot, named by
+    every name joined: past 255 bytes the save failed, and the publish with it."""
+    from analysis.plots import _exps_name, profile_name
+
+    few = ["image-50k-buffer.lr1e-3", "image-50k-buffer.lr2.5e-4"]
+    assert _exps_name(few) == "image-50k-buffer.lr1e-3-vs-image-50k-buffer.lr2.5e-4"
+    many = [f"image-50k-buffer.lr{k}e-4.bs{b}.n3" for k in range(1, 7) for b in (32, 64)]
+    name = profile_name(many, "lives", 8_024)
+    assert len(name.encode()) < 255 and name.startswith("profile-12-experiments-")
+    assert _exps_name(many) == _exps_name(list(many)) != _exps_name(many[:-1])  # stable, distinct
