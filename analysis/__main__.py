@@ -339,7 +339,7 @@ def _names(variable: str, text: str) -> list[str]:
 def cmd_publish(args: argparse.Namespace) -> int:
     from analysis.publish import publish
 
-    experiments = args.exps.split()
+    experiments = list(dict.fromkeys(args.exps.split()))  # a name given twice is published once
     if not experiments:
         raise UsageError('EXPS is required, e.g. EXPS="image-50k-buffer ram-50k-buffer"')
     for exp in experiments:

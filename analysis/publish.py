@@ -102,6 +102,7 @@ class TrainingRecord(TypedDict):
     published_at: str
 
 
+EXPORTED_UNRECORDED = "published weights, training state not recorded"
 _RECORD_TYPES = {
     "state": str, "newest_checkpoint_step": int, "target_steps": int, "checkpoints_committed": int,
     "not_evaluated_steps": list, "unevaluable_steps": list, "complete": bool, "published_at": str,
@@ -124,7 +125,7 @@ def read_record(path: Path) -> TrainingRecord | None:
     steps = [*value["not_evaluated_steps"], *value["unevaluable_steps"]]
     if not all(isinstance(x, int) and not isinstance(x, bool) for x in steps):
         return None
-    if value.get("error") is not None and not isinstance(value["error"], str):
+    if "error" not in value or (value["error"] is not None and not isinstance(value["error"], str)):
         return None
     return value  # type: ignore[return-value]
 
@@ -164,10 +165,12 @@ def training_record(run: RunFolder, spec: ExperimentSpec, rows: list[dict[str, A
         if (step, c.manifest["files"]["model.pt"]["sha256"]) not in evaluated:
             missing.append(step)
     if s is None or _exported(run):
-        state, target = "published weights, training state not recorded", 0
+        state, target = EXPORTED_UNRECORDED, 0
         error = None
     else:
         state, target, error = s.state, s.total_steps, s.error
+        if state == "stopped" and newest >= target:  # at its budget, the ledger's last word a kill
+            state = "budget"
     return {
         "state": state,
         "newest_checkpoint_step": newest,
@@ -186,6 +189,11 @@ def why_partial(record: TrainingRecord, evaluated_any: bool = True) -> str:
     from jobs.status import COMPLETE_STATES
 
     newest, target = record["newest_checkpoint_step"], record["target_steps"]
+    if record["state"] == EXPORTED_UNRECORDED:
+        return (
+            f"weights exported by a publish before training.json existed (step {newest:,}): how far it "
+            "trained is not known; KEEP it from that publication, or PARTIAL=1 publishes it labelled"
+        )
     parts = []
     if record["state"] not in COMPLETE_STATES and newest == 0:
         return f"{record['state']}, no checkpoint yet (target {target:,} steps)"
@@ -308,10 +316,29 @@ def publish(
             raise LookupError(
                 f"another make publish beside PUBLISHED={out_root} is running; try again after it"
             ) from None
+        except OSError as e:  # a file system without locks (some NFS): go on, unguarded
+            log.warning(
+                "cannot lock %s (%s): two publishes at once would not be kept apart", out_root.parent, e
+            )
+        orphans = sorted(out_root.parent.glob(f".old-{out_root.name}-*"))
+        if orphans and not out_root.exists():
+            raise LookupError(
+                f"PUBLISHED={out_root} is missing and {orphans[0]} holds the publication a killed publish "
+                f"moved aside: rename it back to {out_root.name} (or remove it), then publish again"
+            )
         earlier = _earlier(out_root)
         kept = kept_experiments(out_root, earlier, experiments, keep or [], drop or [], protocol)
         plan, left_out = _plan(runs_root, results, experiments, protocol, partial)
         published = list(dict.fromkeys(p.spec.name for p in plan))
+        listed = earlier.get("experiments")
+        there = [e for e in listed if isinstance(e, str)] if isinstance(listed, list) else []
+        emptied = [e for e in experiments if e in there and e not in published and e not in (drop or [])]
+        if emptied:
+            raise LookupError(
+                f"nothing of {', '.join(emptied)} is evaluated now, and the publication at {out_root} holds "
+                "it: publishing would delete it. KEEP keeps it as it is (and leave it out of EXPS), "
+                "DROP deletes it; nothing was touched"
+            )
         partial_runs = [
             {"experiment": p.spec.name, "seed": p.spec.seed, "why": why_partial(p.record)}
             for p in plan
@@ -435,12 +462,22 @@ def _plan(
 
 
 def _earlier(out_root: Path) -> dict[str, Any]:
-    """The mark of the publication at ``out_root`` ({} when none, or when it is unreadable)."""
-    try:
-        value = json.loads((out_root / MARKER).read_text())
-    except (OSError, ValueError):
+    """The mark of the publication at ``out_root`` ({} when there is none). LookupError when
+    it is there but unreadable: what the publication holds is then unknown, so nothing in it
+    may be replaced."""
+    path = out_root / MARKER
+    if not path.exists():
         return {}
-    return value if isinstance(value, dict) else {}
+    try:
+        value = json.loads(path.read_text())
+    except (OSError, ValueError) as e:
+        value = e
+    if not isinstance(value, dict):
+        raise LookupError(
+            f"{path} is unreadable or not a publication's mark, so what the folder holds is unknown and "
+            "nothing was touched: restore it, or publish into a new folder"
+        )
+    return value
 
 
 def _partial_entries(marker: dict[str, Any]) -> list[dict[str, Any]]:
@@ -477,7 +514,10 @@ def kept_experiments(
     both = [e for e in keep if e in drop]
     if both:
         raise LookupError(f"KEEP and DROP both name {', '.join(both)}")
-    kept = [e for e in there if e not in experiments] if keep == ["all"] else list(dict.fromkeys(keep))
+    if keep == ["all"]:
+        kept = [e for e in there if e not in experiments and e not in drop]
+    else:
+        kept = list(dict.fromkeys(keep))
     lost = [e for e in there if e not in experiments and e not in kept and e not in drop]
     if lost and drop != ["all"]:
         raise LookupError(

@@ -523,6 +523,8 @@ def _status(exp: str, runs_root: Path | None) -> str:
             row = {"seed": s.seed, "state": state, "total_steps": s.total_steps}
             if published:  # weights exported by make publish: its training.json, when it wrote one
                 trained = _training(run.root) if s.state != "unreadable" else None
+                if trained is None and (run.root / "training.json").exists():
+                    row["state"] = "published weights (training.json unreadable: state unknown)"
                 if trained is not None:
                     complete = trained["complete"]
                     row["state"] = PUBLISHED_WEIGHTS if complete else f"partial ({trained['state']})"

@@ -529,6 +529,7 @@ def test_keep_and_drop_name_every_experiment_a_publish_would_delete():
     assert kept(["c"], keep=["all"]) == ["a", "a.lr1e-3", "b"]
     assert kept(["a"], keep=["a.lr1e-3"], drop=["b"]) == ["a.lr1e-3"]  # exact names, not prefixes
     assert kept(["c"], drop=["all"]) == []
+    assert kept(["c"], keep=["all"], drop=["b"]) == ["a", "a.lr1e-3"]  # DROP wins over KEEP=all
     assert kept(["c"], keep=["all"], mark={}) == []  # no earlier publication: nothing to keep
     for args, why in (
         ((["c"],), r"holds a, a\.lr1e-3, b, not named now"),
@@ -569,9 +570,32 @@ def test_a_training_record_of_the_wrong_shape_is_not_trusted(tmp_path):
         {**good, "target_steps": True},
         {**good, "not_evaluated_steps": ["x"]},
         {**good, "error": 3},
+        {k: v for k, v in good.items() if k != "error"},  # why_partial reads it
         [good],
     ):
         path.write_text(json.dumps(bad))
         assert read_record(path) is None, bad
     path.write_text('{"state": "bud')
     assert read_record(path) is None
+
+
+@pytest.mark.unit
+def test_a_publication_whose_contents_are_unknown_is_never_replaced(tmp_path):
+    """An unreadable mark skipped the check of what a publish would delete; a publish killed
+    between its two renames left the publication aside as .old-*, and the next one then saw
+    nothing to keep. Both are refused now, before any run is read."""
+    runs, results = tmp_path / "runs", tmp_path / "results"
+    out = tmp_path / "published"
+    out.mkdir()
+    (out / ".publication.json").write_text('{"kind": "publ')
+    (out / "summary").mkdir()
+    with pytest.raises(LookupError, match="unreadable or not a publication's mark"):
+        publish(runs, results, ["smoke-ram"], out, PROTOCOL)
+    (out / ".publication.json").write_text("[1, 2]")
+    with pytest.raises(LookupError, match="unreadable or not a publication's mark"):
+        publish(runs, results, ["smoke-ram"], out, PROTOCOL)
+    assert sorted(p.name for p in out.iterdir()) == [".publication.json", "summary"]
+    out.rename(tmp_path / ".old-published-4242")
+    with pytest.raises(LookupError, match=r"\.old-published-4242 holds the publication a killed publish"):
+        publish(runs, results, ["smoke-ram"], out, PROTOCOL)
+    assert not out.exists() and (tmp_path / ".old-published-4242" / "summary").is_dir()
