@@ -33,11 +33,13 @@ from analysis import plots, science, tables
 from analysis.analyze import runs_of
 from analysis.compare import BUDGETS, compare
 from analysis.protocol import Protocol
+from analysis.report import SUBMITTED_FILES, media_of, write_report
 from analysis.videos import best_and_median, q_values_for_checkpoint, render_episode
 from dqn_core import checkpoint as ck
 from dqn_core.envs import ACTION_NAMES
 from dqn_core.run_folder import RunFolder
 from jobs.spec import ExperimentSpec
+from jobs.status import COMPLETE_STATES, run_status
 
 log = logging.getLogger(__name__)
 EPISODES_MAX_BYTES = 5 * 2**20  # per run: the episodes (with their actions) above this stay out
@@ -132,7 +134,7 @@ def read_record(path: Path) -> TrainingRecord | None:
 
 def _exported(run: RunFolder) -> bool:
     """A run folder that make publish exported (weights and spec), never submitted."""
-    return not any((run.root / name).exists() for name in ("job.json", "attempts.jsonl", "progress.json"))
+    return not any((run.root / name).exists() for name in SUBMITTED_FILES)
 
 
 def training_record(run: RunFolder, spec: ExperimentSpec, rows: list[dict[str, Any]]) -> TrainingRecord:
@@ -141,7 +143,6 @@ def training_record(run: RunFolder, spec: ExperimentSpec, rows: list[dict[str, A
     row of an older checkpoint at the same step (a run resumed from before it) does not count.
     A run exported by an earlier publish carries the record it was published with."""
     from analysis.analyze import evaluable
-    from jobs.status import COMPLETE_STATES, run_status  # the run folder's truth, as make status reads it
 
     now = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
     if _exported(run):
@@ -186,8 +187,6 @@ def training_record(run: RunFolder, spec: ExperimentSpec, rows: list[dict[str, A
 
 def why_partial(record: TrainingRecord, evaluated_any: bool = True) -> str:
     """One line: what makes a run's record partial."""
-    from jobs.status import COMPLETE_STATES
-
     newest, target = record["newest_checkpoint_step"], record["target_steps"]
     if record["state"] == EXPORTED_UNRECORDED:
         return (
@@ -330,8 +329,7 @@ def publish(
         kept = kept_experiments(out_root, earlier, experiments, keep or [], drop or [], protocol)
         plan, left_out = _plan(runs_root, results, experiments, protocol, partial)
         published = list(dict.fromkeys(p.spec.name for p in plan))
-        listed = earlier.get("experiments")
-        there = [e for e in listed if isinstance(e, str)] if isinstance(listed, list) else []
+        there = _experiments_of(earlier)
         emptied = [e for e in experiments if e in there and e not in published and e not in (drop or [])]
         if emptied:
             raise LookupError(
@@ -480,6 +478,12 @@ def _earlier(out_root: Path) -> dict[str, Any]:
     return value
 
 
+def _experiments_of(marker: dict[str, Any]) -> list[str]:
+    """The experiments a publication's mark lists (none when it lists none, or not as names)."""
+    listed = marker.get("experiments")
+    return [e for e in listed if isinstance(e, str)] if isinstance(listed, list) else []
+
+
 def _partial_entries(marker: dict[str, Any]) -> list[dict[str, Any]]:
     entries = marker.get("partial")
     if not isinstance(entries, list):
@@ -499,8 +503,7 @@ def kept_experiments(
     (``all``: every one not published again now), checked: LookupError when one is not in it,
     is also published from RUNS, or was evaluated under another protocol (its rows would not
     compare), and when one of it would be lost unnamed (neither published, kept nor dropped)."""
-    listed = earlier.get("experiments")
-    there = [e for e in listed if isinstance(e, str)] if isinstance(listed, list) else []
+    there = _experiments_of(earlier)
     for name, names in (("KEEP", keep), ("DROP", drop)):
         unknown = [e for e in names if e != "all" and e not in there]
         if unknown:
@@ -537,8 +540,6 @@ def _carry(earlier: Path, build: Path, experiment: str, out: Published) -> None:
     """Copy one experiment of an earlier publication into the one being built, unchanged: its
     summary and episode rows, its exported runs, its learning curves, Q-value plots and each
     run's best-episode video (what the page shows of it)."""
-    from analysis.report import media_of
-
     for rel in (
         f"summary/experiment={experiment}",
         f"episodes/experiment={experiment}",
@@ -587,7 +588,5 @@ def _publish_into(
     for by in plots.X_AXES:
         out.files.append(plots.comparison_curves(summary, everything, by, build / "plots"))
     out.files += sorted((build / "compare").glob("*"))
-    from analysis.report import write_report  # the publication's one page: report/index.html
-
     out.files.append(write_report(build, build / "runs", everything, partial_runs=partial_runs))
     return out

@@ -47,7 +47,7 @@ PUBLISHED_WEIGHTS = "published weights"
 DEFAULT_TITLE = "DQN on Atari Breakout: results"
 PUBLICATION_MARKER = ".publication.json"  # analysis.publish.MARKER (publish imports this module)
 # what a run folder holds once it has been submitted; a published run has none of them
-_SUBMITTED = ("job.json", "attempts.jsonl", "progress.json")
+SUBMITTED_FILES = ("job.json", "attempts.jsonl", "progress.json")
 
 CSS = """
 body{font-family:system-ui,-apple-system,"Segoe UI",Roboto,sans-serif;margin:0 auto;max-width:1400px;
@@ -506,6 +506,7 @@ def _experiment_section(exp: str, summary: pa.Table, results_root: Path, runs_ro
 def _status(exp: str, runs_root: Path | None) -> str:
     if runs_root is None:
         return '<p class="note">Run folders not given (RUNS): no training status.</p>'
+    from analysis.publish import why_partial  # publish imports this module
     from dqn_core.run_folder import find_runs
     from jobs.status import run_status, squeue_snapshot
 
@@ -518,7 +519,7 @@ def _status(exp: str, runs_root: Path | None) -> str:
             s = run_status(run)
             if s is None:
                 continue
-            published = not any((run.root / name).exists() for name in _SUBMITTED)
+            published = not any((run.root / name).exists() for name in SUBMITTED_FILES)
             state = PUBLISHED_WEIGHTS if published and s.state != "unreadable" else s.state
             row = {"seed": s.seed, "state": state, "total_steps": s.total_steps}
             if published:  # weights exported by make publish: its training.json, when it wrote one
@@ -532,7 +533,7 @@ def _status(exp: str, runs_root: Path | None) -> str:
                     row["newest_checkpoint"] = trained["newest_checkpoint_step"]
                     row["not_evaluated"] = len(trained["not_evaluated_steps"])
                     if not complete:
-                        why = _partial_reason(trained)
+                        why = why_partial(trained)
                         errors.append(f"seed {s.seed}: published before it finished: {why}")
                 row["exported_checkpoint"] = s.newest_checkpoint
             else:
@@ -556,15 +557,9 @@ def _status(exp: str, runs_root: Path | None) -> str:
 
 def _training(run_root: Path) -> TrainingRecord | None:
     """A published run's ``training.json`` (how far it had trained when published), or None."""
-    from analysis.publish import TRAINING, read_record
+    from analysis.publish import TRAINING, read_record  # publish imports this module
 
     return read_record(run_root / TRAINING)
-
-
-def _partial_reason(record: TrainingRecord) -> str:
-    from analysis.publish import why_partial
-
-    return why_partial(record)
 
 
 def _partial_banner(results_root: Path, partial: list[dict[str, Any]] | None) -> str:
