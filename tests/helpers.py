@@ -38,13 +38,22 @@ def progress_step(run: Path) -> int:
         return -1
 
 
-def wait_for(predicate: Callable[[], bool], timeout_s: float, what: str, poll_s: float = 0.2) -> None:
+def wait_for(
+    predicate: Callable[[], bool],
+    timeout_s: float,
+    what: str,
+    poll_s: float = 0.2,
+    details: Callable[[], str] | None = None,
+) -> None:
+    """Poll ``predicate``; on time-out fail with ``details()`` (what the run and queue show),
+    so a failure seen once in CI says why."""
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         if predicate():
             return
         time.sleep(poll_s)
-    raise AssertionError(f"timed out after {timeout_s:.0f} s waiting for {what}")
+    said = f"\n{details()}" if details is not None else ""
+    raise AssertionError(f"timed out after {timeout_s:.0f} s waiting for {what}{said}")
 
 
 def final_weights(run: Path, step: int) -> dict[str, torch.Tensor]:

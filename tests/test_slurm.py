@@ -12,6 +12,7 @@ import pytest
 from dqn_core.run_folder import RunFolder
 from dqn_core.trainer import train
 from jobs.catalogue import load_experiment, parse_overrides
+from jobs.job import warning_signal
 from tests.helpers import final_weights, ledger, make, progress_step, same_weights, wait_for
 
 
@@ -28,6 +29,20 @@ if not _slurm_up():
     pytest.skip("no SLURM here (make slurm-up starts one)", allow_module_level=True)
 
 pytestmark = [pytest.mark.slurm, pytest.mark.slow]
+
+
+@pytest.fixture(autouse=True)
+def _cancel_what_the_test_left(tmp_path):
+    """A test that fails mid-way leaves its job queued or running: on a one-node cluster it
+    would hold the node, and every later test would time out behind it. Only jobs whose
+    batch script lies in this test's folder are cancelled."""
+    yield
+    out = subprocess.run(["squeue", "-h", "-o", "%i|%o"], capture_output=True, text=True).stdout
+    mine = [jid for jid, _, script in (line.partition("|") for line in out.splitlines())
+            if script.startswith(f"{tmp_path}/")]  # fmt: skip
+    if mine:
+        subprocess.run(["scancel", *mine], check=False)
+
 
 LONG = (
     "schedule.total_steps=12000 checkpoint.dense_every_steps=2000 checkpoint.dense_until_steps=12000 "
@@ -218,24 +233,63 @@ def test_wait_returns_when_the_job_dies_without_a_result(tmp_path):
     assert time.monotonic() - t < 60  # squeue answered: a short grace, not the 90 s for no answer
 
 
+def _starting_python(run: Path) -> int | None:
+    """The caught-signal mask (/proc SigCgt) of the attempt's process once ``sh`` has exec'd
+    Python (its argv starts ``python -u -m submitit.core._submit``); None before. This
+    one-node cluster's tasks run on this machine."""
+    for proc in Path("/proc").iterdir():
+        try:
+            argv = (proc / "cmdline").read_bytes().split(b"\0")
+            if argv[1:4] != [b"-u", b"-m", b"submitit.core._submit"] or str(run).encode() not in argv[4]:
+                continue  # not the attempt (srun's and sh's argv hold the same words, later on)
+            fields = dict(
+                line.split(":\t", 1) for line in (proc / "status").read_text().splitlines() if ":\t" in line
+            )
+            return int(fields["SigCgt"], 16)
+        except (OSError, ValueError, KeyError):
+            continue
+    return None
+
+
+def _what_the_job_shows(run: Path, jid: str) -> str:
+    def out(*cmd: str) -> str:
+        return subprocess.run(cmd, capture_output=True, text=True).stdout.strip()
+
+    logs = sorted(run.glob("logs/*/*_log.err"))
+    return "\n".join([
+        f"ledger: {[(r['event'], r.get('cause')) for r in ledger(run)]}",
+        f"squeue: {out('squeue', '-h', '-j', jid, '-o', '%i %T %r')}",
+        f"sacct: {out('sacct', '-n', '-X', '-j', jid, '-o', 'JobID,State,ExitCode')}",
+        *(f"{p.name}: ...{p.read_text()[-1500:]}" for p in logs[-2:]),
+    ])  # fmt: skip
+
+
 def test_a_warning_while_the_attempt_starts_does_not_kill_it(tmp_path):
     """Issue 10 item 9: a USR2 that reached an attempt while Python was still starting (no
-    handler yet: the default action kills) ended the run for good, with no requeue."""
+    handler yet: the default action kills) ended the run for good, with no requeue.
+
+    The warning is sent once ``sh`` has exec'd Python and before Python has a handler (its
+    /proc status shows no handler of USR2): the seconds of imports this is about. The
+    milliseconds between the task's start and ``sh``'s ``trap`` are no process of ours (a
+    warning comes at least its lead time before the limit, so never then): a signal sent as
+    the job step appears in squeue could land there and made this test flaky."""
     runs = tmp_path / "runs"
     run = runs / "smoke-ram" / "seed-0"
     submit(runs)
     jid = job_id(run)
+    caught: list[int] = []
 
-    def step_started() -> bool:  # scancel --signal reaches job steps only: wait for srun's step
-        out = subprocess.run(
-            ["squeue", "-h", "--steps", "-j", jid, "-o", "%i"], capture_output=True, text=True
-        )
-        return f"{jid}.0" in out.stdout.split()
+    def python_started() -> bool:
+        got = _starting_python(run)
+        caught[:] = [] if got is None else [got]
+        return got is not None
 
-    wait_for(step_started, 120, "the job step to start", poll_s=0.02)
-    subprocess.run(["scancel", "--signal=USR2", jid], check=True)  # Python is still importing
+    details = lambda: _what_the_job_shows(run, jid)  # noqa: E731
+    wait_for(python_started, 120, "the attempt's Python to start", poll_s=0.005, details=details)
+    subprocess.run(["scancel", "--signal=USR2", jid], check=True)
+    assert not caught[0] & 1 << (warning_signal() - 1), "the warning came after Python's handler"
     # killed, the job would leave the queue with no ledger end at all
-    wait_for(lambda: ends(run)[-1:] == ["finished"], 300, "the run to finish")
+    wait_for(lambda: ends(run)[-1:] == ["finished"], 300, "the run to finish", details=details)
 
 
 def test_evaluation_follows_training_in_jobs_of_its_own_and_redoes_a_killed_one(tmp_path):
