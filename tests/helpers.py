@@ -52,7 +52,12 @@ def wait_for(
         if predicate():
             return
         time.sleep(poll_s)
-    said = f"\n{details()}" if details is not None else ""
+    said = ""
+    if details is not None:
+        try:
+            said = f"\n{details()}"
+        except Exception as e:  # a half-written file must not hide the time-out itself
+            said = f"\n(no details: {e!r})"
     raise AssertionError(f"timed out after {timeout_s:.0f} s waiting for {what}{said}")
 
 

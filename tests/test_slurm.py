@@ -5,6 +5,7 @@ import json
 import os
 import shutil
 import subprocess
+import time
 from pathlib import Path
 
 import pytest
@@ -37,11 +38,14 @@ def _cancel_what_the_test_left(tmp_path):
     would hold the node, and every later test would time out behind it. Only jobs whose
     batch script lies in this test's folder are cancelled."""
     yield
-    out = subprocess.run(["squeue", "-h", "-o", "%i|%o"], capture_output=True, text=True).stdout
-    mine = [jid for jid, _, script in (line.partition("|") for line in out.splitlines())
-            if script.startswith(f"{tmp_path}/")]  # fmt: skip
-    if mine:
+    for _ in range(10):  # again: a job may submit another (evaluation follows training)
+        out = subprocess.run(["squeue", "-h", "-o", "%i|%o"], capture_output=True, text=True).stdout
+        mine = [jid for jid, _, script in (line.partition("|") for line in out.splitlines())
+                if script.startswith(f"{tmp_path}/")]  # fmt: skip
+        if not mine:
+            return
         subprocess.run(["scancel", *mine], check=False)
+        time.sleep(1)
 
 
 LONG = (
@@ -217,7 +221,6 @@ def test_a_job_no_node_can_run_is_refused_not_left_pending(tmp_path, overrides, 
 def test_wait_returns_when_the_job_dies_without_a_result(tmp_path):
     """Issue 10 item 15: WAIT=1 waited forever for a job killed without a result (no sacct)."""
     import sys
-    import time
 
     runs = tmp_path / "runs"
     run = runs / "smoke-ram" / "seed-0"
@@ -233,19 +236,21 @@ def test_wait_returns_when_the_job_dies_without_a_result(tmp_path):
     assert time.monotonic() - t < 60  # squeue answered: a short grace, not the 90 s for no answer
 
 
-def _starting_python(run: Path) -> int | None:
-    """The caught-signal mask (/proc SigCgt) of the attempt's process once ``sh`` has exec'd
-    Python (its argv starts ``python -u -m submitit.core._submit``); None before. This
-    one-node cluster's tasks run on this machine."""
+def _starting_python(run: Path) -> tuple[int, int] | None:
+    """The ignored and caught signal masks (/proc SigIgn, SigCgt) of the attempt's process once
+    ``sh`` has exec'd Python (its argv is ``python -u -m submitit.core._submit <run>/logs/..``);
+    None before. This one-node cluster's tasks run on this machine."""
     for proc in Path("/proc").iterdir():
         try:
             argv = (proc / "cmdline").read_bytes().split(b"\0")
-            if argv[1:4] != [b"-u", b"-m", b"submitit.core._submit"] or str(run).encode() not in argv[4]:
+            folder = argv[4] if len(argv) > 4 else b""
+            ours = argv[1:4] == [b"-u", b"-m", b"submitit.core._submit"]
+            if not ours or not folder.startswith(f"{run}/logs/".encode()):
                 continue  # not the attempt (srun's and sh's argv hold the same words, later on)
             fields = dict(
                 line.split(":\t", 1) for line in (proc / "status").read_text().splitlines() if ":\t" in line
             )
-            return int(fields["SigCgt"], 16)
+            return int(fields["SigIgn"], 16), int(fields["SigCgt"], 16)
         except (OSError, ValueError, KeyError):
             continue
     return None
@@ -268,26 +273,30 @@ def test_a_warning_while_the_attempt_starts_does_not_kill_it(tmp_path):
     """Issue 10 item 9: a USR2 that reached an attempt while Python was still starting (no
     handler yet: the default action kills) ended the run for good, with no requeue.
 
-    The warning is sent once ``sh`` has exec'd Python and before Python has a handler (its
-    /proc status shows no handler of USR2): the seconds of imports this is about. The
-    milliseconds between the task's start and ``sh``'s ``trap`` are no process of ours (a
-    warning comes at least its lead time before the limit, so never then): a signal sent as
-    the job step appears in squeue could land there and made this test flaky."""
+    The warning is sent once ``sh`` has exec'd Python, whose /proc status, read just before,
+    shows USR2 ignored (the trap) and no handler yet: the seconds of imports this is about.
+    The milliseconds of ``sh``'s own start, before its ``trap``, stay unprotected; a real
+    warning comes its lead time before the limit (the spec keeps that lead below the limit),
+    so never then, but a signal sent the moment the job step appears in squeue could land
+    there, and made this test flaky."""
     runs = tmp_path / "runs"
     run = runs / "smoke-ram" / "seed-0"
     submit(runs)
     jid = job_id(run)
-    caught: list[int] = []
+    masks: list[tuple[int, int]] = []
 
     def python_started() -> bool:
         got = _starting_python(run)
-        caught[:] = [] if got is None else [got]
+        masks[:] = [] if got is None else [got]
         return got is not None
 
     details = lambda: _what_the_job_shows(run, jid)  # noqa: E731
-    wait_for(python_started, 120, "the attempt's Python to start", poll_s=0.005, details=details)
+    wait_for(python_started, 120, "the attempt's Python to start", poll_s=0.02, details=details)
     subprocess.run(["scancel", "--signal=USR2", jid], check=True)
-    assert not caught[0] & 1 << (warning_signal() - 1), "the warning came after Python's handler"
+    ignored, caught = masks[0]
+    usr2 = 1 << (warning_signal() - 1)
+    assert not caught & usr2, "Python was found only after its handler was installed"
+    assert ignored & usr2, "the attempt's Python starts with the warning signal's default (death)"
     # killed, the job would leave the queue with no ledger end at all
     wait_for(lambda: ends(run)[-1:] == ["finished"], 300, "the run to finish", details=details)
 
@@ -298,7 +307,6 @@ def test_evaluation_follows_training_in_jobs_of_its_own_and_redoes_a_killed_one(
     while it plays a checkpoint's games leaves no table of it, which a later one then writes."""
     import glob
     import signal
-    import time
 
     import pyarrow.parquet as pq
 
