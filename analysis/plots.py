@@ -126,7 +126,7 @@ def aggregate_curves(matched: pa.Table, experiments: list[str], by: str, out_dir
         lo = np.array([nan if r["iqm_ci_low"] is None else r["iqm_ci_low"] for r in mine])
         hi = np.array([nan if r["iqm_ci_high"] is None else r["iqm_ci_high"] for r in mine])
         seeds = max(r["n_seeds"] for r in mine)
-        (line,) = ax.plot(x, y, marker="o", label=f"{exp} (IQM of up to {seeds} seeds)")
+        (line,) = ax.plot(x, y, marker="o", label=f"{exp} ({_of_seeds(seeds, 'IQM of up to ')})")
         ax.fill_between(x, lo, hi, alpha=0.25, color=line.get_color())
         top = max(top, float(np.nanmax(np.concatenate([y, hi]))))
     _reference_lines(ax, top)
@@ -161,7 +161,7 @@ def performance_profile_plot(
     fig, ax = plt.subplots(figsize=(8, 4.5))
     for exp, v in scores.items():
         profile, lo, hi = stats.performance_profile(v, taus)
-        (line,) = ax.plot(taus, profile, drawstyle="steps-post", label=f"{exp} ({len(v)} seeds)")
+        (line,) = ax.plot(taus, profile, drawstyle="steps-post", label=f"{exp} ({_of_seeds(len(v))})")
         if lo is not None:
             ax.fill_between(taus, lo, hi, step="post", alpha=0.25, color=line.get_color())
     unit = BUDGET_LABELS[by]
@@ -188,3 +188,8 @@ def q_values_plot(q_values: np.ndarray, action_names: list[str], title: str, pat
     path.parent.mkdir(parents=True, exist_ok=True)
     _save(fig, path)
     return path
+
+
+def _of_seeds(n: int, lead: str = "") -> str:
+    """A legend's seed count: one seed is said so (no IQM, no band), never "1 seeds"."""
+    return "1 seed" if n == 1 else f"{lead}{n} seeds"

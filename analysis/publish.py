@@ -344,11 +344,21 @@ def publish(
         ]
         partial_runs += left_out
         partial_runs += [e for e in _partial_entries(earlier) if e["experiment"] in kept]
+        order = publication_order(there, published, kept)
         return _build_and_swap(
-            plan, results, published, kept, out_root, protocol, stat, partial_runs, left_out
+            plan, results, published, kept, order, out_root, protocol, stat, partial_runs, left_out
         )
     finally:
         os.close(fd)  # and with it the lock
+
+
+def publication_order(there: list[str], published: list[str], kept: list[str]) -> list[str]:
+    """The experiments of a publication in the order its tables take: the earlier one's that
+    stay (kept or published again) in its order, then the new ones. The comparison's budgets
+    are its first experiment's checkpoints, so a sweep published beside earlier experiments
+    must not become the first: the earlier tables would lose every row past its budget."""
+    staying = [e for e in there if e in kept or e in published]
+    return staying + [e for e in dict.fromkeys(published + kept) if e not in staying]
 
 
 def _build_and_swap(
@@ -356,6 +366,7 @@ def _build_and_swap(
     results: Path,
     published: list[str],
     kept: list[str],
+    order: list[str],
     out_root: Path,
     protocol: Protocol,
     stat: str,
@@ -366,11 +377,13 @@ def _build_and_swap(
     old = out_root.with_name(f".old-{out_root.name}-{os.getpid()}")
     shutil.rmtree(build, ignore_errors=True)
     try:
-        out = _publish_into(plan, results, published, kept, out_root, build, protocol, stat, partial_runs)
+        out = _publish_into(
+            plan, results, published, kept, order, out_root, build, protocol, stat, partial_runs
+        )
         out.notes += [f"{e['experiment']} seed {e['seed']}: {e['why']}" for e in left_out]
         marker = {
             "kind": "publication",
-            "experiments": published + kept,
+            "experiments": order,
             "protocol_id": protocol.protocol_id,
             "partial": partial_runs,  # runs published before they finished (PARTIAL=1), and why
             "kept": kept,
@@ -561,6 +574,7 @@ def _publish_into(
     results: Path,
     published: list[str],
     kept: list[str],
+    everything: list[str],
     earlier: Path,
     build: Path,
     protocol: Protocol,
@@ -568,7 +582,7 @@ def _publish_into(
     partial_runs: list[dict[str, Any]],
 ) -> Published:
     """Build the publication in ``build``: the runs of ``plan``, the experiments ``kept`` from
-    the one at ``earlier``, then the tables, plots and page over all of them."""
+    the one at ``earlier``, then the tables, plots and page over ``everything`` (in that order)."""
     out = Published(build)
     for planned in plan:
         publish_run(planned, results, build, protocol, out)
@@ -577,7 +591,6 @@ def _publish_into(
             out.notes.append(f"{planned.spec.name} seed {planned.spec.seed}: published as PARTIAL: {why}")
     for experiment in kept:
         _carry(earlier, build, experiment, out)
-    everything = published + kept
     summary = tables.read(build, "summary", protocol.protocol_id)
     science.refuse_mixed(summary, everything, build)
     for experiment in published:

@@ -6,6 +6,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.dataset as ds
 import pyarrow.parquet as pq
@@ -498,7 +499,8 @@ def test_publish_keeps_an_earlier_publications_experiments_whose_runs_are_gone(r
     assert "smoke-ram: kept from the earlier publication as it was" in done.notes
     after = {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.relative_to(out) in before}
     assert after == before  # rows, weights, training record and video byte for byte
-    assert json.loads((out / ".publication.json").read_text())["experiments"] == ["smoke-ram-b", "smoke-ram"]
+    # the earlier experiment stays first: the tables' budgets are the first experiment's checkpoints
+    assert json.loads((out / ".publication.json").read_text())["experiments"] == ["smoke-ram", "smoke-ram-b"]
     assert set(tables.read(out, "summary")["experiment"].to_pylist()) == {"smoke-ram", "smoke-ram-b"}
     by_steps = pq.read_table(out / "compare" / "by-steps.parquet")
     assert set(by_steps["experiment"].to_pylist()) >= {"smoke-ram", "smoke-ram-b"}
@@ -512,6 +514,36 @@ def test_publish_keeps_an_earlier_publications_experiments_whose_runs_are_gone(r
     publish(other, results, ["smoke-ram-b"], out, PROTOCOL, drop=["smoke-ram"])
     assert not (out / "runs" / "smoke-ram").exists()
     assert json.loads((out / ".publication.json").read_text())["experiments"] == ["smoke-ram-b"]
+
+
+@pytest.mark.unit
+def test_a_sweep_published_beside_earlier_experiments_does_not_cut_their_tables():
+    """Publishing a 300k-step sweep beside 1M-step experiments (KEEP=all) made the sweep the
+    first experiment, whose checkpoints are the comparison's budgets: every row past 300k of
+    the earlier tables was gone. The earlier publication's order stays first."""
+    from analysis.compare import seed_scores
+    from analysis.publish import publication_order
+
+    order = publication_order(["long", "other"], published=["sweep.a", "sweep.b"], kept=["long", "other"])
+    assert order == ["long", "other", "sweep.a", "sweep.b"]
+    assert publication_order(["long", "other"], ["long"], ["other"]) == ["long", "other"]  # published again
+    assert publication_order(["long", "other"], ["new"], ["other"]) == ["other", "new"]  # long dropped
+    assert publication_order([], ["b", "a"], []) == ["b", "a"]  # no earlier one: EXPS's order
+
+    def row(exp: str, seed: int, step: int) -> dict:
+        return {"experiment": exp, "seed": seed, "checkpoint_step": step, "reward_mean": step / 1e5}
+
+    rows = [row("long", 0, s) for s in (100_000, 500_000, 1_000_000)]
+    rows += [row(e, seed, s) for e in ("sweep.a", "sweep.b") for seed in (0, 1) for s in (100_000, 300_000)]
+    rows += [row("other", 0, s) for s in (100_000, 1_000_000)]
+    summary = pa.Table.from_pylist(rows)
+    scores = seed_scores(summary, order, "steps")
+    assert sorted({b for b, _, _ in scores}) == [100_000, 500_000, 1_000_000]
+    assert {b: picks[0]["reward_mean"] for b, e, picks in scores if e == "long"} == {
+        100_000: 1.0, 500_000: 5.0, 1_000_000: 10.0
+    }  # fmt: skip
+    sweep_first = seed_scores(summary, ["sweep.a", "sweep.b", "long", "other"], "steps")
+    assert sorted({b for b, _, _ in sweep_first}) == [100_000, 300_000]  # what it was: long's 1M lost
 
 
 @pytest.mark.unit

@@ -222,28 +222,9 @@ def check_page(browser, page_path: Path) -> tuple[list[str], list[dict], dict]:
     return problems, cells, media
 
 
-def test_report_in_chromium(browser, built):
-    results, runs = built
-    page = results / "report" / "index.html"
-    html = page.read_text()
-    assert "http://" not in html and "https://" not in html and "<script" not in html  # no network
-    problems, cells, media = check_page(browser, page)
-    assert problems == []
-
-    # every figure and every run's best-episode video is on the page, and shows
-    pngs = sorted(p.name for p in (results / "plots").glob("*.png"))
-    assert sorted(Path(i["src"]).name for i in media["images"]) == pngs
-    assert len(media["videos"]) == 2 and all(v["ready"] >= 2 and v["duration"] > 0 for v in media["videos"])
-    assert all(v["controls"] and v["muted"] and v["preload"] == "auto" for v in media["videos"])
-    assert media["title"] == TITLE and media["h1"] == [TITLE, 0]  # escaped: text, not markup
-
-    # sweeps and experiments: the variant under its sweep; run status as jobs.status gives it
-    assert media["groups"] == [f"Sweep {SWEEP}", "Experiments", "Across experiments"]
-    states = dict((name, s) for name, s in media["states"])
-    assert states["status-exp-a"] == ["published weights"]
-    assert states[f"status-{EXPS[1]}"] == [run_status(RunFolder.of(runs, EXPS[1], 0)).state]
-
-    # the numbers on the page are the Parquet's: every row and column of every compare table
+def assert_numbers_are_the_parquets(cells: list[dict], results: Path) -> None:
+    """Every row and column of every compare table of ``results`` is on the page, shown as the
+    report formats it, with the exact value in its data attribute."""
     compare_tables = {p.stem: pq.read_table(p) for p in (results / "compare").glob("*.parquet")}
     assert {"by-lives", "by-steps", "by-hours", "literature"} <= set(compare_tables)
     seen: dict[str, set[tuple[int, str]]] = {name: set() for name in compare_tables}
@@ -271,6 +252,31 @@ def test_report_in_chromium(browser, built):
     for name, table in compare_tables.items():
         every = {(i, col) for i in range(table.num_rows) for col in table.column_names}
         assert seen[name] == every, f"{name}: cells missing from the page: {sorted(every - seen[name])[:5]}"
+
+
+def test_report_in_chromium(browser, built):
+    results, runs = built
+    page = results / "report" / "index.html"
+    html = page.read_text()
+    assert "http://" not in html and "https://" not in html and "<script" not in html  # no network
+    problems, cells, media = check_page(browser, page)
+    assert problems == []
+
+    # every figure and every run's best-episode video is on the page, and shows
+    pngs = sorted(p.name for p in (results / "plots").glob("*.png"))
+    assert sorted(Path(i["src"]).name for i in media["images"]) == pngs
+    assert len(media["videos"]) == 2 and all(v["ready"] >= 2 and v["duration"] > 0 for v in media["videos"])
+    assert all(v["controls"] and v["muted"] and v["preload"] == "auto" for v in media["videos"])
+    assert media["title"] == TITLE and media["h1"] == [TITLE, 0]  # escaped: text, not markup
+
+    # sweeps and experiments: the variant under its sweep; run status as jobs.status gives it
+    assert media["groups"] == [f"Sweep {SWEEP}", "Experiments", "Across experiments"]
+    states = dict((name, s) for name, s in media["states"])
+    assert states["status-exp-a"] == ["published weights"]
+    assert states[f"status-{EXPS[1]}"] == [run_status(RunFolder.of(runs, EXPS[1], 0)).state]
+
+    # the numbers on the page are the Parquet's: every row and column of every compare table
+    assert_numbers_are_the_parquets(cells, results)
 
 
 def test_broken_report_is_caught(browser, built, tmp_path):
@@ -314,3 +320,18 @@ def test_report_cli_mistakes_write_nothing(tmp_path, capsys):
         assert not (results / "report").exists()
     assert main(["report", "--results", str(results)]) == 0
     assert (results / "report" / "index.html").is_file()
+
+
+PUBLISHED = Path(__file__).resolve().parents[1] / "results" / "published"
+
+
+def test_the_published_report_opens_in_chromium(browser):
+    """The page the README shows, as committed: every figure and best-episode video loads and
+    plays, nothing on it fails, and its numbers are its own Parquet tables'."""
+    problems, cells, media = check_page(browser, PUBLISHED / "report" / "index.html")
+    assert problems == []
+    pngs = sorted(p.name for p in (PUBLISHED / "plots").glob("*.png"))
+    assert sorted(Path(i["src"]).name for i in media["images"]) == pngs
+    mp4s = sorted(p.name for p in (PUBLISHED / "videos").glob("*.mp4"))
+    assert sorted(Path(v["src"]).name for v in media["videos"]) == mp4s
+    assert_numbers_are_the_parquets(cells, PUBLISHED)
