@@ -74,7 +74,8 @@ def seed_scores(summary: pa.Table, experiments: list[str], by: str) -> list[tupl
     """``(budget, experiment, picks)`` in budget order: the newest checkpoint row of each seed
     within the budget, from the seeds trained that far (a run not yet at a budget is no result
     there: its newest checkpoint is not carried forward). The budgets are the first seed's of
-    the first experiment."""
+    the first experiment and, past its last, every other experiment's first seed's beyond it:
+    an experiment trained further than the first is never cut off at the first one's end."""
     column, scale = BUDGETS[by]
     rows = summary.to_pylist()
     per: dict[str, dict[int, list[dict]]] = {}
@@ -87,8 +88,14 @@ def seed_scores(summary: pa.Table, experiments: list[str], by: str) -> list[tupl
             f"no evaluated checkpoints of {', '.join(missing)} in the summary table "
             "(run make analyze EXP=... first)"
         )
-    first_seed = min(per[experiments[0]])
-    grid = sorted({r[column] * scale for r in per[experiments[0]][first_seed]})
+
+    def first_seeds_budgets(exp: str) -> set[float]:
+        return {r[column] * scale for r in per[exp][min(per[exp])]}
+
+    reference = first_seeds_budgets(experiments[0])
+    end = max(reference)
+    beyond = {b for e in experiments[1:] for b in first_seeds_budgets(e) if b > end * (1 + 1e-9)}
+    grid = sorted(reference | beyond)
     out = []
     for budget in grid:
         for exp in experiments:

@@ -312,6 +312,15 @@ def test_matched_budgets_never_carry_a_run_past_its_newest_checkpoint():
         (200_000, "long"): 2.0, (200_000, "short"): 20.0,
         (300_000, "long"): 3.0,
     }  # fmt: skip
+    # the shorter one first: its budgets, then the longer one's past its end (never cut off there)
+    table = matched_budgets(pa.Table.from_pylist([*long_run, *short_run]), ["short", "long"], "steps")
+    got = {(r["budget"], r["experiment"]): r["reward_mean"] for r in table.to_pylist()}
+    assert got == {
+        (100_000, "long"): 1.0, (100_000, "short"): 10.0,
+        (150_000, "long"): 1.0, (150_000, "short"): 15.0,
+        (200_000, "long"): 2.0, (200_000, "short"): 20.0,
+        (300_000, "long"): 3.0,
+    }  # fmt: skip
 
 
 def test_seeds_of_different_science_are_never_pooled(runs, tmp_path):
@@ -519,8 +528,9 @@ def test_publish_keeps_an_earlier_publications_experiments_whose_runs_are_gone(r
 @pytest.mark.unit
 def test_a_sweep_published_beside_earlier_experiments_does_not_cut_their_tables():
     """Publishing a 300k-step sweep beside 1M-step experiments (KEEP=all) made the sweep the
-    first experiment, whose checkpoints are the comparison's budgets: every row past 300k of
-    the earlier tables was gone. The earlier publication's order stays first."""
+    first experiment, whose checkpoints were the comparison's budgets: every row past 300k of
+    the earlier tables was gone. The earlier publication's order stays first, and the budgets
+    go on past the first experiment's end whatever the order."""
     from analysis.compare import seed_scores
     from analysis.publish import publication_order
 
@@ -543,7 +553,7 @@ def test_a_sweep_published_beside_earlier_experiments_does_not_cut_their_tables(
         100_000: 1.0, 500_000: 5.0, 1_000_000: 10.0
     }  # fmt: skip
     sweep_first = seed_scores(summary, ["sweep.a", "sweep.b", "long", "other"], "steps")
-    assert sorted({b for b, _, _ in sweep_first}) == [100_000, 300_000]  # what it was: long's 1M lost
+    assert sorted({b for b, _, _ in sweep_first}) == [100_000, 300_000, 500_000, 1_000_000]  # none cut
 
 
 @pytest.mark.unit

@@ -6,6 +6,7 @@ Skipped only where chromium or playwright is missing and CI is not set; under CI
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 from pathlib import Path
@@ -227,6 +228,7 @@ def assert_numbers_are_the_parquets(cells: list[dict], results: Path) -> None:
     report formats it, with the exact value in its data attribute."""
     compare_tables = {p.stem: pq.read_table(p) for p in (results / "compare").glob("*.parquet")}
     assert {"by-lives", "by-steps", "by-hours", "literature"} <= set(compare_tables)
+    assert all(t.num_rows > 0 for t in compare_tables.values()) and cells, "nothing to check"
     seen: dict[str, set[tuple[int, str]]] = {name: set() for name in compare_tables}
     for c in cells:
         if c["table"] not in compare_tables:
@@ -331,7 +333,27 @@ def test_the_published_report_opens_in_chromium(browser):
     problems, cells, media = check_page(browser, PUBLISHED / "report" / "index.html")
     assert problems == []
     pngs = sorted(p.name for p in (PUBLISHED / "plots").glob("*.png"))
-    assert sorted(Path(i["src"]).name for i in media["images"]) == pngs
+    assert pngs and sorted(Path(i["src"]).name for i in media["images"]) == pngs
     mp4s = sorted(p.name for p in (PUBLISHED / "videos").glob("*.mp4"))
-    assert sorted(Path(v["src"]).name for v in media["videos"]) == mp4s
+    assert mp4s and sorted(Path(v["src"]).name for v in media["videos"]) == mp4s
+    html = (PUBLISHED / "report" / "index.html").read_text()
+    assert "http://" not in html and "https://" not in html and "<script" not in html  # no network
+    mark = json.loads((PUBLISHED / ".publication.json").read_text())
+    for experiment in mark["experiments"]:  # every published experiment has its section
+        assert f'id="s-exp-{experiment}"' in html, experiment
     assert_numbers_are_the_parquets(cells, PUBLISHED)
+
+
+@pytest.mark.unit
+def test_every_file_the_readme_links_exists():
+    """Published figures carry a digest of their experiments in their names: a publish that
+    adds one renames them, and the README's images would point at nothing."""
+    import re
+
+    root = PUBLISHED.parents[1]
+    readme = (root / "README.md").read_text()
+    targets = {t.split("#")[0] for t in re.findall(r"\]\(([^)\s]+)\)", readme)}
+    local = sorted(t for t in targets if t and not re.match(r"[a-z]+://", t))
+    assert any(t.endswith(".png") for t in local)
+    missing = [t for t in local if not (root / t).exists()]
+    assert missing == [], f"README links to files that are not there: {missing}"

@@ -39,13 +39,15 @@ def _cancel_what_the_test_left(tmp_path):
     batch script lies in this test's folder are cancelled."""
     yield
     for _ in range(10):  # again: a job may submit another (evaluation follows training)
-        out = subprocess.run(["squeue", "-h", "-o", "%i|%o"], capture_output=True, text=True).stdout
-        mine = [jid for jid, _, script in (line.partition("|") for line in out.splitlines())
+        out = subprocess.run(["squeue", "-h", "-r", "-o", "%i|%o"], capture_output=True, text=True)
+        mine = [jid for jid, _, script in (line.partition("|") for line in out.stdout.splitlines())
                 if script.startswith(f"{tmp_path}/")]  # fmt: skip
-        if not mine:
+        if out.returncode == 0 and not mine:
             return
-        subprocess.run(["scancel", *mine], check=False)
+        if mine:
+            subprocess.run(["scancel", *mine], check=False)
         time.sleep(1)
+    pytest.fail(f"jobs of this test still queued after scancel (squeue: {out.returncode}): {mine}")
 
 
 LONG = (
