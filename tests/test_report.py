@@ -24,6 +24,7 @@ from analysis.protocol import Protocol
 from dqn_core.run_folder import RunFolder
 from jobs.status import run_status
 from tests.conftest import small_spec
+from tests.helpers import ROOT
 
 PROTOCOL = Protocol(episodes=8, max_episode_steps=3_000)
 EXPS = ["exp-a", "exp-b.lr1e-3"]  # exp-b.lr1e-3: a sweep's variant (its run folder says so)
@@ -324,7 +325,7 @@ def test_report_cli_mistakes_write_nothing(tmp_path, capsys):
     assert (results / "report" / "index.html").is_file()
 
 
-PUBLISHED = Path(__file__).resolve().parents[1] / "results" / "published"
+PUBLISHED = ROOT / "results" / "published"
 
 
 def test_the_published_report_opens_in_chromium(browser):
@@ -350,10 +351,9 @@ def test_every_file_the_readme_links_exists():
     adds one renames them, and the README's images would point at nothing."""
     import re
 
-    root = PUBLISHED.parents[1]
-    readme = (root / "README.md").read_text()
+    readme = (ROOT / "README.md").read_text()
     targets = {t.split("#")[0] for t in re.findall(r"\]\(([^)\s]+)\)", readme)}
     local = sorted(t for t in targets if t and not re.match(r"[a-z]+://", t))
     assert any(t.endswith(".png") for t in local)
-    missing = [t for t in local if not (root / t).exists()]
+    missing = [t for t in local if not (ROOT / t).exists()]
     assert missing == [], f"README links to files that are not there: {missing}"
