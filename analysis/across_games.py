@@ -41,6 +41,9 @@ GAMES_SCHEMA = pa.schema(
         pa.field("random_score", pa.float64()),
         pa.field("human_score", pa.float64()),
         pa.field("dqn_score", pa.float64()),  # Nature DQN at 50M steps (null where unpublished)
+        # Data-Efficient Rainbow at 100k steps (null outside the Atari 100k games): the figure the
+        # Atari 100k protocol compares with, whatever the row's own budget
+        pa.field("der_100k_score", pa.float64()),
         pa.field("seeds", pa.string()),
         pa.field("checkpoint_steps", pa.string()),
     ]
@@ -182,6 +185,7 @@ def games_table(scored: Scored, agents: Agents) -> pa.Table:
                 "random_score": None if ref is None else ref.random,
                 "human_score": None if ref is None else ref.human,
                 "dqn_score": None if ref is None else ref.dqn,
+                "der_100k_score": None if ref is None else ref.der_100k,
                 "seeds": ",".join(str(p["seed"]) for p in picks),
                 "checkpoint_steps": ",".join(str(p["checkpoint_step"]) for p in picks),
             }
@@ -298,14 +302,14 @@ def _ci(r: dict, name: str) -> str:
 def markdown_games(table: pa.Table) -> str:
     lines = [
         "| agent steps | agent | game | seeds | reward IQM | reward mean | human-norm. IQM | "
-        "random | human | Nature DQN |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "random | human | Nature DQN | DER at 100k |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in table.to_pylist():
         cells = [
             f"{r['budget_steps']:,}", r["agent"], r["game"], str(r["n_seeds"]), _num(r["reward_iqm"], 1),
             _num(r["reward_mean"], 1), _num(r["human_normalized_iqm"], 3), _num(r["random_score"], 1),
-            _num(r["human_score"], 1), _num(r["dqn_score"], 1),
+            _num(r["human_score"], 1), _num(r["dqn_score"], 1), _num(r["der_100k_score"], 1),
         ]  # fmt: skip
         lines.append(f"| {' | '.join(cells)} |")
     return "\n".join(lines) + "\n"

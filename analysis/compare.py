@@ -336,6 +336,8 @@ def _literature_of(game: str) -> list[dict]:
     ]
     if ref.dqn is not None:
         named.append(("Nature DQN", ref.dqn, "literature (Mnih et al. 2015)"))
+    if ref.der_100k is not None:
+        named.append(("DER at 100k steps", ref.der_100k, "literature (van Hasselt et al. 2019)"))
     return [
         {"agent": f"{game}: {name}", "score": v, "human_normalized": human_normalized(v, game), "note": note}
         for name, v, note in named

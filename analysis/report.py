@@ -62,6 +62,7 @@ GAMES_COLUMNS = {  # the per-game table's columns as shown, raw (the game's poin
     "n_seeds": "seeds", "reward_iqm": "reward IQM", "reward_mean": "reward mean",
     "human_normalized_iqm": "human-norm. IQM", "human_normalized_mean": "human-norm. mean",
     "random_score": "random", "human_score": "human", "dqn_score": "Nature DQN",
+    "der_100k_score": "DER at 100k",
 }  # fmt: skip
 DEFAULT_TITLE = "DQN on Atari Breakout: results"
 PUBLICATION_MARKER = MARKER  # analysis.publication.MARKER: the folder is a publication

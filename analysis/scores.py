@@ -5,7 +5,11 @@ Random and human are the no-op-start scores of the 57 games as the field uses th
 rliable's notebooks normalise with): each an average over whole games capped at 108,000 frames
 (27,000 agent steps), started with 1-30 no-ops. The DQN figure is Nature DQN's (Mnih et al. 2015,
 Extended Data Table 2: no-op starts, epsilon 0.05, 50M agent steps x 4 frames) where the paper
-has one (49 of the 57 games). Keys are ALE ROM names (``env.game``).
+has one (49 of the 57 games). The DER figure is Data-Efficient Rainbow's at the Atari 100k budget
+(van Hasselt et al. 2019: 100k agent steps, evaluated with epsilon 0.001), for the 26 games of that
+benchmark, as the SPR authors tabulate it (``atari_der_scores`` in mila-iqia/spr's
+``src/rlpyt_utils.py``; the same figures as SPR's and rliable's DER rows). Keys are ALE ROM names
+(``env.game``).
 """
 
 from __future__ import annotations
@@ -18,6 +22,7 @@ class Reference(NamedTuple):
     random: float
     human: float
     dqn: float | None = None  # Nature DQN's score, where Mnih et al. 2015 report one
+    der_100k: float | None = None  # Data-Efficient Rainbow at 100k agent steps (Atari 100k games)
 
 
 REFERENCE = {
@@ -79,6 +84,17 @@ REFERENCE = {
     "yars_revenge": Reference(3092.9, 54576.9),
     "zaxxon": Reference(32.5, 9173.3, 4977),
 }
+
+# Data-Efficient Rainbow at 100k agent steps (van Hasselt et al. 2019), the Atari 100k games only
+DER_100K = {
+    "alien": 739.9, "amidar": 188.6, "assault": 431.2, "asterix": 470.8, "bank_heist": 51.0,
+    "battle_zone": 10124.6, "boxing": 0.2, "breakout": 1.9, "chopper_command": 861.8,
+    "crazy_climber": 16185.3, "demon_attack": 508.0, "freeway": 27.9, "frostbite": 866.8,
+    "gopher": 349.5, "hero": 6857.0, "jamesbond": 301.6, "kangaroo": 779.3, "krull": 2851.5,
+    "kung_fu_master": 14346.1, "ms_pacman": 1204.1, "pong": -19.3, "private_eye": 97.8,
+    "qbert": 1152.9, "road_runner": 9600.0, "seaquest": 354.1, "up_n_down": 2877.4,
+}  # fmt: skip
+REFERENCE.update({game: REFERENCE[game]._replace(der_100k=score) for game, score in DER_100K.items()})
 
 
 def reference(game: str) -> Reference | None:

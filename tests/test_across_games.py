@@ -109,12 +109,13 @@ def test_compare_writes_games_and_aggregate_tables_and_a_single_game_compare_doe
         ("b", "pong"),
     }
     pong = next(r for r in games if (r["agent"], r["game"]) == ("b", "pong"))
-    assert (pong["reward_mean"], pong["human_normalized_mean"], pong["random_score"], pong["dqn_score"]) == (
-        pytest.approx(-3.05),
-        pytest.approx(0.5),
-        -20.7,
-        18.9,
-    )
+    assert (
+        pong["reward_mean"],
+        pong["human_normalized_mean"],
+        pong["random_score"],
+        pong["dqn_score"],
+        pong["der_100k_score"],
+    ) == (pytest.approx(-3.05), pytest.approx(0.5), -20.7, 18.9, -19.3)
     assert {r["over"] for r in pq.read_table(out / "aggregate.parquet").to_pylist()} == {"own", "shared"}
     assert (out / "aggregate.md").is_file() and (out / "agents-improvement.parquet").is_file()
     assert "## Across games" in md and "optimality gap" in md

@@ -41,18 +41,21 @@ def test_the_default_game_leaves_every_existing_digest_as_it_was():
 
 
 @pytest.mark.parametrize(
-    ("game", "random", "human", "dqn"),
-    [  # DQN Zoo's atari_data.py (random, human); Mnih et al. 2015 Extended Data Table 2 (DQN)
-        ("breakout", 1.7, 30.5, 401.2),
-        ("pong", -20.7, 14.6, 18.9),
-        ("freeway", 0.0, 29.6, 30.3),
-        ("boxing", 0.1, 12.1, 71.8),
-        ("space_invaders", 148.0, 1668.7, 1976),
-        ("skiing", -17098.1, -4336.9, None),
+    ("game", "random", "human", "dqn", "der_100k"),
+    [  # DQN Zoo's atari_data.py (random, human); Mnih et al. 2015 Extended Data Table 2 (DQN);
+        # van Hasselt et al. 2019 as SPR's table gives it (DER at 100k steps, Atari 100k games only)
+        ("breakout", 1.7, 30.5, 401.2, 1.9),
+        ("pong", -20.7, 14.6, 18.9, -19.3),
+        ("freeway", 0.0, 29.6, 30.3, 27.9),
+        ("ms_pacman", 307.3, 6951.6, 2311, 1204.1),
+        ("road_runner", 11.5, 7845.0, 18257, 9600.0),
+        ("boxing", 0.1, 12.1, 71.8, 0.2),
+        ("space_invaders", 148.0, 1668.7, 1976, None),
+        ("skiing", -17098.1, -4336.9, None, None),
     ],
 )
-def test_reference_scores_are_the_published_ones(game, random, human, dqn):
-    assert scores.reference(game) == (random, human, dqn)
+def test_reference_scores_are_the_published_ones(game, random, human, dqn, der_100k):
+    assert scores.reference(game) == (random, human, dqn, der_100k)
     assert scores.human_normalized(random, game) == 0.0
     assert scores.human_normalized(human, game) == pytest.approx(1.0)
 
@@ -61,6 +64,7 @@ def test_the_reference_table_is_atari_57_and_every_name_is_an_ale_rom():
     from dqn_core.games import known_games
 
     assert len(scores.REFERENCE) == 57 and set(scores.REFERENCE) <= set(known_games())
+    assert len(scores.DER_100K) == 26 and set(scores.DER_100K) <= set(scores.REFERENCE)  # Atari 100k
     assert math.isnan(scores.human_normalized(3.0, "cartpole"))
 
 
