@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import os
 import sys
 from pathlib import Path
 
@@ -187,14 +186,14 @@ def _bad_runs(bad: list[str]) -> int:
 
 def cmd_follow(args: argparse.Namespace) -> int:
     """One run's pending checkpoints, as training commits them (started by the job layer)."""
-    from analysis.follow import follow
+    from analysis.follow import follow, machine_cores
 
     protocol = _protocol(args)
     seed = _seed(args)
     args.exp = _exp(args)
     if seed is None:
         raise UsageError("SEED is required: the evaluation that follows training is of one run")
-    slots = (os.cpu_count() or 1) if args.machine_slots else 0  # one per core of the machine
+    slots = machine_cores() if args.machine_slots else 0  # one per core the machine gives
     report = follow(Path(args.runs), Path(args.results), args.exp, seed, protocol, slots)
     if report is None:
         print(f"{args.exp} seed {seed}: another evaluation follows this run; nothing to do here")

@@ -21,6 +21,7 @@ import contextlib
 import fcntl
 import json
 import logging
+import math
 import os
 import stat
 import tempfile
@@ -75,6 +76,36 @@ def slots_dir() -> Path:
     run root (a folder of the user's own, mode 0700)."""
     given = os.environ.get(SLOTS_DIR_ENV)
     return Path(given) if given else Path(tempfile.gettempdir()) / f"dqn-evaluation-slots-{os.getuid()}"
+
+
+def machine_cores(cgroup_root: Path = Path("/sys/fs/cgroup"), own: Path = Path("/proc/self/cgroup")) -> int:
+    """How many cores this machine lets the user's evaluations use: every core, or fewer where a
+    cgroup CPU quota caps the container (cgroup v2 ``cpu.max``, v1 ``cpu.cfs_quota_us``), so a
+    container with a 2-core quota on a 64-core host does not start 64 evaluations."""
+    cores = os.cpu_count() or 1
+    quota = _cgroup_quota(cgroup_root, own)
+    return max(1, min(cores, math.ceil(quota))) if quota else cores
+
+
+def _cgroup_quota(root: Path, own: Path) -> float | None:
+    """Cores' worth of CPU time the process's cgroup may use, or None when it is not capped."""
+    try:
+        for line in own.read_text().splitlines():
+            hierarchy, controllers, path = line.split(":", 2)
+            rel = path.lstrip("/")
+            if hierarchy == "0" and not controllers:  # v2: "max 100000" or "200000 100000"
+                cpu_max = root / rel / "cpu.max"
+                if cpu_max.exists():
+                    quota, period = cpu_max.read_text().split()
+                    return None if quota == "max" else int(quota) / int(period)
+            elif "cpu" in controllers.split(","):  # v1: the quota is -1 when not capped
+                folder = root / controllers / rel
+                folder = folder if folder.exists() else root / controllers  # the container's root
+                quota_us = int((folder / "cpu.cfs_quota_us").read_text())
+                return quota_us / int((folder / "cpu.cfs_period_us").read_text()) if quota_us > 0 else None
+    except (OSError, ValueError):
+        pass  # no cgroup, or a layout not known here: the machine's cores
+    return None
 
 
 @contextlib.contextmanager

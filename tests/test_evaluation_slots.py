@@ -76,3 +76,32 @@ def test_a_start_that_only_waits_holds_no_torch(tmp_path):
     code = "import sys, analysis.follow, analysis.__main__; print('torch' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.stdout.strip() == "False", out.stderr
+
+
+def _cgroup(tmp_path, own: str, files: dict[str, str]):
+    for rel, text in files.items():
+        (tmp_path / rel).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / rel).write_text(text)
+    (tmp_path / "self-cgroup").write_text(own)
+    return tmp_path, tmp_path / "self-cgroup"
+
+
+@pytest.mark.unit
+@pytest.mark.parametrize(
+    ("own", "files", "cores"),
+    [  # a container's CPU quota caps the slots: 1.5 cores' worth of time is 2 slots
+        ("0::/job\n", {"job/cpu.max": "150000 100000\n"}, 2),
+        ("0::/job\n", {"job/cpu.max": "max 100000\n"}, None),
+        (  # v1, the container's own folder not mounted: its root's quota
+            "4:cpu,cpuacct:/docker/x\n",
+            {"cpu,cpuacct/cpu.cfs_quota_us": "100000", "cpu,cpuacct/cpu.cfs_period_us": "100000"},
+            1,
+        ),
+        ("1:cpu:/\n", {"cpu/cpu.cfs_quota_us": "-1", "cpu/cpu.cfs_period_us": "100000"}, None),
+        ("0::/job\n", {}, None),  # no cpu controller there: the machine's cores
+    ],
+)
+def test_the_slot_count_honours_a_cgroup_cpu_quota(tmp_path, monkeypatch, own, files, cores):
+    monkeypatch.setattr(os, "cpu_count", lambda: 64)
+    root, self_cgroup = _cgroup(tmp_path, own, files)
+    assert follow.machine_cores(root, self_cgroup) == (cores or 64)
