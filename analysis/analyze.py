@@ -121,12 +121,13 @@ def analyze(
     protocol: Protocol,
     progress_bar: bool | None = None,
     workers: int | None = None,
-    slot: Callable[[], contextlib.AbstractContextManager[int | None]] | None = None,
+    slot: Callable[[int], contextlib.AbstractContextManager[int | None]] | None = None,
 ) -> AnalyzeReport:
     """Evaluate each verified checkpoint that has no summary row under ``protocol`` yet, on
     ``workers`` processes (default: one per core this process may use; on CUDA, one). ``slot``:
     the context each checkpoint's evaluation runs in (the machine's evaluation slots, taken
-    for that checkpoint only), yielding the workers to use (None: ``workers``)."""
+    for that checkpoint only, at most as many as it can use: on CUDA one process plays every
+    game), yielding the workers to use (None: ``workers``)."""
     report = AnalyzeReport()
     device = pick_device("auto")
     workers = workers or len(os.sched_getaffinity(0))
@@ -165,7 +166,8 @@ def analyze(
         for n, (c, summary_path, episodes_path) in enumerate(todo, start=1):
             keys = checkpoint_keys(spec, c, protocol)
             if not episodes_path.exists():
-                with slot() if slot is not None else contextlib.nullcontext(None) as held:
+                usable = workers if device.type == "cpu" else 1
+                with slot(usable) if slot is not None else contextlib.nullcontext(None) as held:
                     net, _ = load_network(spec, ck.load_torch(c, "model", device), device)
                     episodes = _evaluate_with_progress(
                         spec,

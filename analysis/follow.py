@@ -109,16 +109,19 @@ def _cgroup_quota(root: Path, own: Path) -> float | None:
 
 
 @contextlib.contextmanager
-def machine_slots(count: int, folder: Path | None = None, label: str = "") -> Iterator[int | None]:
+def machine_slots(
+    count: int, folder: Path | None = None, label: str = "", most: int | None = None
+) -> Iterator[int | None]:
     """Hold at least one of the machine's ``count`` evaluation slots (``flock`` on
-    ``slot-<i>.lock``; a killed holder's lock goes with it), and then every other slot free:
-    yields how many are held (the workers to use). Waiters line up on ``queue.lock`` in the
+    ``slot-<i>.lock``; a killed holder's lock goes with it), and then every other slot free, up
+    to ``most`` (an evaluation that cannot use more, one on CUDA): yields how many are held
+    (the workers to use). Waiters line up on ``queue.lock`` in the
     kernel, so only the first polls (once a second) and none spins. Slots that cannot be
     used (a folder not the user's, a file system without locks) are warned about once and the
     evaluation runs uncapped (yields None): a cap must never stop an evaluation."""
     folder = folder or slots_dir()
     try:
-        held = _take_slots(count, folder, label)
+        held = _take_slots(count, folder, label, most or count)
     except OSError as e:
         log.warning("%s: the evaluation slots in %s are unusable (%s): evaluating uncapped", label, folder, e)
         yield None
@@ -130,7 +133,7 @@ def machine_slots(count: int, folder: Path | None = None, label: str = "") -> It
             os.close(fd)  # releases its lock
 
 
-def _take_slots(count: int, folder: Path, label: str) -> list[int]:
+def _take_slots(count: int, folder: Path, label: str, most: int) -> list[int]:
     folder.mkdir(mode=0o700, parents=True, exist_ok=True)
     st = os.lstat(folder)
     if not stat.S_ISDIR(st.st_mode) or st.st_uid != os.getuid():
@@ -143,6 +146,8 @@ def _take_slots(count: int, folder: Path, label: str) -> list[int]:
         said = False
         while True:
             for i in range(count):
+                if len(held) == most:
+                    break
                 fd = os.open(folder / f"slot-{i}.lock", flags, 0o600)
                 try:
                     fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -163,14 +168,18 @@ def _take_slots(count: int, folder: Path, label: str) -> list[int]:
         os.close(queue)  # the next in line polls now
 
 
-def _checkpoint_slots(count: int, label: str) -> Callable[[], contextlib.AbstractContextManager[int | None]]:
+Slot = Callable[[int], contextlib.AbstractContextManager[int | None]]  # most usable -> held
+
+
+def _checkpoint_slots(count: int, label: str) -> Slot:
     """Each checkpoint's evaluation inside :func:`machine_slots` (taken again for each one, so
-    a run with a backlog does not keep the slots from the others), its torch threads as many
-    as the slots held (the evaluation in this process when one is)."""
+    a run with a backlog does not keep the slots from the others), holding at most the slots
+    it can use, its torch threads as many as the slots held (the evaluation in this process
+    when one is)."""
 
     @contextlib.contextmanager
-    def slot() -> Iterator[int | None]:
-        with machine_slots(count, label=label) as held:
+    def slot(most: int) -> Iterator[int | None]:
+        with machine_slots(count, label=label, most=most) as held:
             if held is not None:
                 import torch
 
@@ -226,7 +235,7 @@ def _evaluate_pending(
     runs_root: Path,
     results: Path,
     protocol: Protocol,
-    slot: Callable[[], contextlib.AbstractContextManager[int | None]] | None = None,
+    slot: Slot | None = None,
 ) -> FollowReport:
     from analysis.analyze import analyze  # torch: only once there is something to evaluate
 

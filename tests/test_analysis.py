@@ -1,5 +1,7 @@
 """The analysis stage on the checkpoints of a real smoke run."""
 
+import contextlib
+import os
 import shutil
 import threading
 from pathlib import Path
@@ -747,3 +749,15 @@ def test_a_publication_whose_contents_are_unknown_is_never_replaced(tmp_path):
     with pytest.raises(LookupError, match=r"\.old-published-4242 holds the publication a killed publish"):
         publish(runs, results, ["smoke-ram"], out, PROTOCOL)
     assert not out.exists() and (tmp_path / ".old-published-4242" / "summary").is_dir()
+
+
+def test_each_checkpoint_is_evaluated_inside_its_slot_asking_for_the_cores_it_can_use(runs, tmp_path):
+    asked: list[int] = []
+
+    @contextlib.contextmanager
+    def slot(most: int):
+        asked.append(most)
+        yield 1  # one slot held: one worker, in this process
+
+    report = analyze(runs, tmp_path, "smoke-ram", None, PROTOCOL, slot=slot)
+    assert report.evaluated == 3 and asked == [len(os.sched_getaffinity(0))] * 3  # CPU: a worker per core

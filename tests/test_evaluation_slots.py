@@ -25,6 +25,8 @@ def test_an_evaluation_takes_every_free_slot_and_waits_without_cpu_while_all_are
     monkeypatch.setattr(follow, "SLOT_POLL_S", 0.05)
     with follow.machine_slots(3, tmp_path) as n:
         assert n == 3  # alone on the machine: a worker per core
+    with follow.machine_slots(3, tmp_path, most=1) as n, follow.machine_slots(3, tmp_path) as m:
+        assert (n, m) == (1, 2)  # one that can use one core (CUDA) leaves the others theirs
     other = _hold(tmp_path, 1)
     with follow.machine_slots(3, tmp_path) as n:
         assert n == 2
