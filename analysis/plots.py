@@ -170,6 +170,25 @@ def profile_name(experiments: list[str], by: str, budget: float) -> str:
     return f"profile-{_exps_name(experiments)}-at-{label}-{by}.png"
 
 
+Profile = tuple[str, np.ndarray, np.ndarray | None, np.ndarray | None]  # label, share, band low, high
+
+
+def _profile_figure(taus: np.ndarray, profiles: list[Profile], labels: dict[str, str], path: Path) -> Path:
+    """One performance-profile figure: a step curve per agent, its band shaded."""
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    for label, profile, lo, hi in profiles:
+        (line,) = ax.plot(taus, profile, drawstyle="steps-post", label=label)
+        if lo is not None:
+            ax.fill_between(taus, lo, hi, step="post", alpha=0.25, color=line.get_color())
+    if "human" in labels:
+        ax.axvline(1.0, color="grey", linestyle="--", linewidth=1, label=labels["human"])
+    ax.set(xlabel=labels["x"], ylabel=labels["y"], title=labels["title"], ylim=(-0.02, 1.02))
+    ax.legend(fontsize=8)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    _save(fig, path)
+    return path
+
+
 def performance_profile_plot(
     scores: dict[str, list[float]], by: str, budget: float, out_dir: Path, taus: np.ndarray | None = None
 ) -> Path:
@@ -179,25 +198,16 @@ def performance_profile_plot(
     if taus is None:
         low, high = min(0.0, float(everything.min())), float(everything.max())
         taus = np.linspace(low, high + max(1.0, 0.05 * (high - low)), 201)
-    fig, ax = plt.subplots(figsize=(8, 4.5))
-    for exp, v in scores.items():
-        profile, lo, hi = stats.performance_profile(v, taus)
-        (line,) = ax.plot(taus, profile, drawstyle="steps-post", label=f"{exp} ({_of_seeds(len(v))})")
-        if lo is not None:
-            ax.fill_between(taus, lo, hi, step="post", alpha=0.25, color=line.get_color())
-    unit = BUDGET_LABELS[by]
+    profiles = [
+        (f"{exp} ({_of_seeds(len(v))})", *stats.performance_profile(v, taus)) for exp, v in scores.items()
+    ]
     at = f"{budget:.2f}" if by == "hours" else f"{int(budget):,}"
-    ax.set(
-        xlabel="threshold tau (mean evaluation reward)",
-        ylabel="share of seeds scoring above tau",
-        title=f"performance profile at {at} {unit} (95% bootstrap band over seeds)",
-        ylim=(-0.02, 1.02),
-    )
-    ax.legend(fontsize=8)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    path = out_dir / profile_name(list(scores), by, budget)
-    _save(fig, path)
-    return path
+    labels = {
+        "x": "threshold tau (mean evaluation reward)",
+        "y": "share of seeds scoring above tau",
+        "title": f"performance profile at {at} {BUDGET_LABELS[by]} (95% bootstrap band over seeds)",
+    }
+    return _profile_figure(taus, profiles, labels, out_dir / profile_name(list(scores), by, budget))
 
 
 def games_profile_plot(scores: dict[str, list[np.ndarray]], budget: int, out_dir: Path) -> Path:
@@ -205,27 +215,21 @@ def games_profile_plot(scores: dict[str, list[np.ndarray]], budget: int, out_dir
     games) whose human-normalised score is above each threshold, with its 95% stratified band."""
     everything = np.concatenate([g for games in scores.values() for g in games])
     taus = np.linspace(min(0.0, float(everything.min())), max(1.0, float(everything.max())) * 1.05, 201)
-    fig, ax = plt.subplots(figsize=(8, 4.5))
-    for agent, games in scores.items():
-        profile, lo, hi = stats.games_performance_profile(games, taus)
-        n_runs = sum(len(g) for g in games)
-        (line,) = ax.plot(
-            taus, profile, drawstyle="steps-post", label=f"{agent} ({len(games)} games, {n_runs} runs)"
+    profiles = [
+        (
+            f"{agent} ({len(games)} games, {sum(len(g) for g in games)} runs)",
+            *stats.games_performance_profile(games, taus),
         )
-        if lo is not None:
-            ax.fill_between(taus, lo, hi, step="post", alpha=0.25, color=line.get_color())
-    ax.axvline(1.0, color="grey", linestyle="--", linewidth=1, label="human (1.0)")
-    ax.set(
-        xlabel="threshold tau (human-normalised score)",
-        ylabel="share of runs scoring above tau",
-        title=f"performance profile over games at {budget:,} agent steps (95% stratified band)",
-        ylim=(-0.02, 1.02),
-    )
-    ax.legend(fontsize=8)
-    out_dir.mkdir(parents=True, exist_ok=True)
+        for agent, games in scores.items()
+    ]
+    labels = {
+        "x": "threshold tau (human-normalised score)",
+        "y": "share of runs scoring above tau",
+        "title": f"performance profile over games at {budget:,} agent steps (95% stratified band)",
+        "human": "human (1.0)",
+    }
     path = out_dir / f"profile-games-{_exps_name(list(scores))}-steps-{budget}.png"
-    _save(fig, path)
-    return path
+    return _profile_figure(taus, profiles, labels, path)
 
 
 def q_values_plot(q_values: np.ndarray, action_names: list[str], title: str, path: Path) -> Path:
