@@ -22,7 +22,14 @@ import torch
 from dqn_core import checkpoint as ckpt_io
 from dqn_core.agent import DQNAgent, UpdateStats
 from dqn_core.envs import ACTION_MAP, AtariEnv, CartPoleEnv, StepResult, env_of
-from dqn_core.machine import device_name, keep_freed_memory, pick_device, precision_for, usable_threads
+from dqn_core.machine import (
+    bf16_native,
+    device_name,
+    keep_freed_memory,
+    pick_device,
+    precision_for,
+    usable_threads,
+)
 from dqn_core.metrics import MetricsLog, atomic_write_text, format_duration
 from dqn_core.networks import build_q_network
 from dqn_core.replay import LanedReplay, ReplayBuffer
@@ -538,6 +545,7 @@ def restore(
     agent.load_state_dict(
         {part: ckpt_io.load_torch(ckpt, name, agent.device) for part, name in AGENT_FILES.items()}
     )
+    keep_precision(state.get("trained_on", {}).get("precision"), agent, counters.step)
     torch_rng = ckpt_io.load_torch(ckpt, "torch_rng")
     torch.set_rng_state(torch_rng["cpu"])
     if "cuda" in torch_rng and torch.cuda.is_available():
@@ -554,6 +562,30 @@ def restore(
     if obs.shape == pieces.envs[0].obs_shape:  # older code saved one game's observation alone
         obs = obs[None]
     return counters, obs
+
+
+def keep_precision(trained: str | None, agent: DQNAgent, step: int) -> None:
+    """A run goes on in the precision it was trained in: resumed on a node of another kind
+    (a pre-empted job requeued elsewhere, a session on another CPU), the precision this device
+    alone would pick could change the run's numerics half-way. The exception: bf16 where the
+    device has no bf16 units, about 6x slower than fp32 there (machine.bf16_native)."""
+    if trained not in ("fp32", "bf16") or trained == agent.precision:
+        return
+    if trained == "bf16" and not bf16_native(agent.device):
+        log.warning(
+            "trained in bf16 up to step %d, but this device has no bf16 units: the run goes on in "
+            "fp32 (its numerics change at this step; the checkpoints say which they were)",
+            step,
+        )
+        return
+    log.warning(
+        "trained in %s up to step %d: the run goes on in %s (this device alone would pick %s)",
+        trained,
+        step,
+        trained,
+        agent.precision,
+    )
+    agent.precision = trained  # autocast only: on the CPU both keep the channels-last layout
 
 
 def _progress_bar(enabled: bool | None, start: int, total: int) -> Any:

@@ -142,6 +142,45 @@ def test_bf16_only_on_a_cpu_with_bf16_units(monkeypatch, caplog, flags, expected
     assert conv.is_contiguous(memory_format=torch.channels_last)
 
 
+@pytest.mark.unit
+@pytest.mark.parametrize(
+    ("flags", "trained", "expected", "said"),
+    [
+        ({"avx2", "amx_bf16"}, "fp32", "fp32", "trained in fp32 up to step 500"),  # not bf16 half-way
+        ({"avx2", "amx_bf16"}, None, "bf16", ""),  # a checkpoint that does not say: as this device picks
+        ({"avx2", "fma"}, "bf16", "fp32", "no bf16 units"),  # bf16 would be 6x slower here
+        ({"avx2", "fma"}, "fp32", "fp32", ""),
+    ],
+)
+def test_a_resumed_run_keeps_its_precision(monkeypatch, caplog, flags, trained, expected, said):
+    monkeypatch.setattr(machine, "cpu_flags", lambda: flags)
+    agent = trainer.build(small_spec("smoke-image"), torch.device("cpu")).agent
+    caplog.clear()
+    trainer.keep_precision(trained, agent, 500)
+    assert agent.precision == expected
+    assert (said in caplog.text) if said else "trained in" not in caplog.text
+
+
+def test_a_run_begun_in_fp32_resumes_in_fp32_where_bf16_units_are(tmp_path, monkeypatch, caplog):
+    spec = small_spec(
+        "cartpole",
+        agent__precision="bf16",
+        schedule__total_steps=600,
+        schedule__learning_starts=100,
+        checkpoint__dense_every_steps=300,
+        checkpoint__dense_until_steps=600,
+    )
+    run = RunFolder.of(tmp_path, spec.name, 0)
+    monkeypatch.setattr(machine, "cpu_flags", lambda: {"avx2"})  # begun on a CPU without them
+    train(spec, run, should_stop=stop_after(300))
+    monkeypatch.setattr(machine, "cpu_flags", lambda: {"avx2", "amx_bf16"})  # requeued on one with
+    caplog.clear()
+    assert train(spec, run).step == 600
+    assert "trained in fp32 up to step 300: the run goes on in fp32" in caplog.text
+    state = json.loads((run.checkpoint_dir(600) / "state.json").read_text())
+    assert state["trained_on"]["precision"] == "fp32"
+
+
 def test_run_folder_layout(tmp_path):
     spec = small_spec("smoke-ram")
     run = RunFolder.of(tmp_path, spec.name, spec.seed)
