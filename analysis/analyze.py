@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
+import torch
 
 from analysis import tables
 from analysis.evaluate import Episode, evaluate, load_network
@@ -113,6 +114,12 @@ def summary_table(keys: dict[str, object], episodes: pa.Table, protocol: Protoco
     )
 
 
+def slots_usable(device: torch.device, workers: int) -> int:
+    """The machine's evaluation slots one checkpoint's evaluation can use: a worker process per
+    slot on the CPU; on CUDA one process plays every game, so more would sit idle."""
+    return workers if device.type == "cpu" else 1
+
+
 def analyze(
     runs_root: Path,
     results_root: Path,
@@ -166,7 +173,7 @@ def analyze(
         for n, (c, summary_path, episodes_path) in enumerate(todo, start=1):
             keys = checkpoint_keys(spec, c, protocol)
             if not episodes_path.exists():
-                usable = workers if device.type == "cpu" else 1
+                usable = slots_usable(device, workers)
                 with slot(usable) if slot is not None else contextlib.nullcontext(None) as held:
                     net, _ = load_network(spec, ck.load_torch(c, "model", device), device)
                     episodes = _evaluate_with_progress(

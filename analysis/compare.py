@@ -316,30 +316,28 @@ def against_literature(summary: pa.Table, experiments: list[str]) -> pa.Table:
     return pa.Table.from_pylist(out)
 
 
+DER_NOTE = "literature (van Hasselt et al. 2019, Atari 100k)"
+
+
 def _literature_of(game: str) -> list[dict]:
-    if game == "breakout":
-        return [
-            {
-                "agent": name,
-                "score": score,
-                "human_normalized": human_normalized(score),
-                "note": "literature (Hessel et al. 2018)",
-            }
-            for name, score in LITERATURE.items()
-        ]
     ref = reference_scores.reference(game)
-    if ref is None:
+    if game == "breakout":  # the study's table, names as the paper gives them
+        named = [(name, score, "literature (Hessel et al. 2018)") for name, score in LITERATURE.items()]
+        prefix = ""
+    elif ref is None:
         return []
-    named = [
-        ("random", ref.random, "Atari-57 no-op table (DQN Zoo)"),
-        ("human", ref.human, "Atari-57 no-op table (DQN Zoo)"),
-    ]
-    if ref.dqn is not None:
-        named.append(("Nature DQN", ref.dqn, "literature (Mnih et al. 2015)"))
-    if ref.der_100k is not None:
-        named.append(("DER at 100k steps", ref.der_100k, "literature (van Hasselt et al. 2019)"))
+    else:
+        named = [
+            ("random", ref.random, "Atari-57 no-op table (DQN Zoo)"),
+            ("human", ref.human, "Atari-57 no-op table (DQN Zoo)"),
+        ]
+        if ref.dqn is not None:
+            named.append(("Nature DQN", ref.dqn, "literature (Mnih et al. 2015)"))
+        prefix = f"{game}: "
+    if ref is not None and ref.der_100k is not None:
+        named.append(("DER at 100k steps", ref.der_100k, DER_NOTE))
     return [
-        {"agent": f"{game}: {name}", "score": v, "human_normalized": human_normalized(v, game), "note": note}
+        {"agent": f"{prefix}{name}", "score": v, "human_normalized": human_normalized(v, game), "note": note}
         for name, v, note in named
     ]
 

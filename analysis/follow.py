@@ -12,7 +12,8 @@ Locally (``--machine-slots``) the evaluations of a user's runs on the machine sh
 per core (:func:`machine_slots`): a sweep's or a search's runs each start an evaluation, and
 dozens of them at once thrash (a load of 80 seen on two cores, far slower than one after
 another). Each checkpoint's evaluation waits for a slot without using the CPU and takes every
-slot free then, one worker each. On SLURM the cluster gives each evaluation job its cores.
+slot free then, as many as it can use (one on CUDA), one worker each. On SLURM the cluster
+gives each evaluation job its cores.
 """
 
 from __future__ import annotations
@@ -79,33 +80,43 @@ def slots_dir() -> Path:
 
 
 def machine_cores(cgroup_root: Path = Path("/sys/fs/cgroup"), own: Path = Path("/proc/self/cgroup")) -> int:
-    """How many cores this machine lets the user's evaluations use: every core, or fewer where a
-    cgroup CPU quota caps the container (cgroup v2 ``cpu.max``, v1 ``cpu.cfs_quota_us``), so a
+    """How many cores this machine lets the user's evaluations use: the cores this process may
+    run on (a cpuset or taskset pins fewer than the host has), fewer still where a cgroup CPU
+    quota caps it or any cgroup above it (v2 ``cpu.max``, v1 ``cpu.cfs_quota_us``), so a
     container with a 2-core quota on a 64-core host does not start 64 evaluations."""
-    cores = os.cpu_count() or 1
+    cores = len(os.sched_getaffinity(0))
     quota = _cgroup_quota(cgroup_root, own)
     return max(1, min(cores, math.ceil(quota))) if quota else cores
 
 
 def _cgroup_quota(root: Path, own: Path) -> float | None:
-    """Cores' worth of CPU time the process's cgroup may use, or None when it is not capped."""
+    """The smallest CPU quota, in cores, of the process's cgroup and those above it (a systemd
+    slice's or a system container's cap sits above the process's own); None where none caps."""
+    quotas: list[float] = []
     try:
         for line in own.read_text().splitlines():
             hierarchy, controllers, path = line.split(":", 2)
-            rel = path.lstrip("/")
             if hierarchy == "0" and not controllers:  # v2: "max 100000" or "200000 100000"
-                cpu_max = root / rel / "cpu.max"
-                if cpu_max.exists():
-                    quota, period = cpu_max.read_text().split()
-                    return None if quota == "max" else int(quota) / int(period)
+                base, files = root, ("cpu.max",)
             elif "cpu" in controllers.split(","):  # v1: the quota is -1 when not capped
-                folder = root / controllers / rel
-                folder = folder if folder.exists() else root / controllers  # the container's root
-                quota_us = int((folder / "cpu.cfs_quota_us").read_text())
-                return quota_us / int((folder / "cpu.cfs_period_us").read_text()) if quota_us > 0 else None
-    except (OSError, ValueError):
-        pass  # no cgroup, or a layout not known here: the machine's cores
-    return None
+                base, files = root / controllers, ("cpu.cfs_quota_us", "cpu.cfs_period_us")
+            else:
+                continue
+            folder = base / path.lstrip("/")
+            while True:  # up to the hierarchy's root (a container sees its own cgroup as the root)
+                if (folder / files[0]).exists():
+                    if len(files) == 1:
+                        quota, period = (folder / files[0]).read_text().split()
+                    else:
+                        quota, period = ((folder / f).read_text().strip() for f in files)
+                    if quota != "max" and int(quota) > 0:
+                        quotas.append(int(quota) / int(period))
+                if folder == base or base not in folder.parents:
+                    break
+                folder = folder.parent
+    except (OSError, ValueError, ZeroDivisionError):
+        pass  # no cgroup, or a layout not known here: what was read, or the machine's cores
+    return min(quotas) if quotas else None
 
 
 @contextlib.contextmanager
@@ -121,7 +132,7 @@ def machine_slots(
     evaluation runs uncapped (yields None): a cap must never stop an evaluation."""
     folder = folder or slots_dir()
     try:
-        held = _take_slots(count, folder, label, most or count)
+        held = _take_slots(count, folder, label, count if most is None else max(1, most))
     except OSError as e:
         log.warning("%s: the evaluation slots in %s are unusable (%s): evaluating uncapped", label, folder, e)
         yield None

@@ -884,9 +884,9 @@ def _agent_section(
     out.append(
         '<p class="note">Raw: the IQM and mean over seeds of each seed&#x27;s mean evaluation reward, in '
         "the game&#x27;s own points; human-normalised with the random and human reference scores beside "
-        "them; Nature DQN: Mnih et al. 2015 at 50M agent steps; DER at 100k: Data-Efficient Rainbow "
-        "at 100k agent steps, van Hasselt et al. 2019, evaluated with epsilon 0.001 (the Atari 100k "
-        "games only; &ndash; where there is none).</p>"
+        "them; Nature DQN: Mnih et al. 2015 at 50M agent steps (&ndash; where it has none); DER at "
+        "100k (where the table has it): Data-Efficient Rainbow at 100k agent steps, van Hasselt et al. "
+        "2019, evaluated with epsilon 0.001, for the Atari 100k games only.</p>"
     )
     out.append(_details("games", games, rows))
     if profiles:

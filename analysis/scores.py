@@ -8,7 +8,8 @@ Extended Data Table 2: no-op starts, epsilon 0.05, 50M agent steps x 4 frames) w
 has one (49 of the 57 games). The DER figure is Data-Efficient Rainbow's at the Atari 100k budget
 (van Hasselt et al. 2019: 100k agent steps, evaluated with epsilon 0.001), for the 26 games of that
 benchmark, as the SPR authors tabulate it (``atari_der_scores`` in mila-iqia/spr's
-``src/rlpyt_utils.py``; the same figures as SPR's and rliable's DER rows). Keys are ALE ROM names
+``src/rlpyt_utils.py``, the figures SPR's paper compares with; rliable's DER rows are its own
+re-runs, not these). Keys are ALE ROM names
 (``env.game``).
 """
 

@@ -53,7 +53,7 @@ def bf16_native(device: torch.device) -> bool:
     on the CPU. Without them oneDNN has no bf16 convolution and torch takes a reference kernel
     instead: 311 ms per update against 49 ms in fp32 on an AVX2 EPYC (measured here)."""
     if device.type == "cuda":
-        return torch.cuda.is_bf16_supported()
+        return torch.cuda.is_bf16_supported(including_emulation=False)  # a T4's or V100's is emulated
     return bool(cpu_flags() & {"amx_bf16", "avx512_bf16"})
 
 

@@ -31,7 +31,7 @@ from dqn_core.machine import (
     usable_threads,
 )
 from dqn_core.metrics import MetricsLog, atomic_write_text, format_duration
-from dqn_core.networks import build_q_network
+from dqn_core.networks import build_q_network, place
 from dqn_core.replay import LanedReplay, ReplayBuffer
 from dqn_core.run_folder import RunFolder
 from dqn_core.schedules import beta_at, epsilon_at, is_checkpoint_step
@@ -585,7 +585,9 @@ def keep_precision(trained: str | None, agent: DQNAgent, step: int) -> None:
         trained,
         agent.precision,
     )
-    agent.precision = trained  # autocast only: on the CPU both keep the channels-last layout
+    agent.precision = trained
+    for net in (agent.online, agent.target):  # the layout that precision runs fastest in (in place)
+        place(net, agent.device, trained)
 
 
 def _progress_bar(enabled: bool | None, start: int, total: int) -> Any:

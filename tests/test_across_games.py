@@ -116,6 +116,8 @@ def test_compare_writes_games_and_aggregate_tables_and_a_single_game_compare_doe
         pong["dqn_score"],
         pong["der_100k_score"],
     ) == (pytest.approx(-3.05), pytest.approx(0.5), -20.7, 18.9, -19.3)
+    games_md = (out / "games.md").read_text()
+    assert "| DER at 100k |" in games_md and "| -19.3 |" in games_md  # pong's DER beside its row
     assert {r["over"] for r in pq.read_table(out / "aggregate.parquet").to_pylist()} == {"own", "shared"}
     assert (out / "aggregate.md").is_file() and (out / "agents-improvement.parquet").is_file()
     assert "## Across games" in md and "optimality gap" in md
@@ -147,6 +149,7 @@ def test_the_literature_table_normalises_each_experiment_by_its_own_game(results
     assert pong["human_normalized"] == pytest.approx(0.5)  # (-3.05 + 20.7) / 35.3, not Breakout's scale
     assert rows["pong: random"]["score"] == -20.7 and rows["pong: Nature DQN"]["score"] == 18.9
     assert rows["human"]["score"] == 30.5  # Breakout's rows as before
+    assert rows["DER at 100k steps"]["score"] == 1.9 and rows["pong: DER at 100k steps"]["score"] == -19.3
 
 
 def test_a_game_without_reference_scores_is_left_out_of_the_aggregates_and_named(results):

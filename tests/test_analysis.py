@@ -751,7 +751,12 @@ def test_a_publication_whose_contents_are_unknown_is_never_replaced(tmp_path):
     assert not out.exists() and (tmp_path / ".old-published-4242" / "summary").is_dir()
 
 
-def test_each_checkpoint_is_evaluated_inside_its_slot_asking_for_the_cores_it_can_use(runs, tmp_path):
+def test_each_checkpoint_is_evaluated_inside_its_slot_asking_for_the_cores_it_can_use(
+    runs, tmp_path, monkeypatch
+):
+    import analysis.analyze
+
+    monkeypatch.setattr(analysis.analyze, "pick_device", lambda kind: torch.device("cpu"))  # a GPU too
     asked: list[int] = []
 
     @contextlib.contextmanager

@@ -13,6 +13,15 @@ import pytest
 from analysis import follow
 
 
+@pytest.mark.unit
+def test_an_evaluation_asks_for_a_slot_per_worker_on_the_cpu_and_one_on_cuda():
+    import torch
+
+    from analysis.analyze import slots_usable
+
+    assert slots_usable(torch.device("cpu"), 3) == 3 and slots_usable(torch.device("cuda"), 3) == 1
+
+
 def _hold(folder: Path, i: int) -> int:
     folder.mkdir(parents=True, exist_ok=True)
     fd = os.open(folder / f"slot-{i}.lock", os.O_RDWR | os.O_CREAT, 0o644)
@@ -27,6 +36,8 @@ def test_an_evaluation_takes_every_free_slot_and_waits_without_cpu_while_all_are
         assert n == 3  # alone on the machine: a worker per core
     with follow.machine_slots(3, tmp_path, most=1) as n, follow.machine_slots(3, tmp_path) as m:
         assert (n, m) == (1, 2)  # one that can use one core (CUDA) leaves the others theirs
+    with follow.machine_slots(3, tmp_path, most=0) as n:
+        assert n == 1  # never none
     other = _hold(tmp_path, 1)
     with follow.machine_slots(3, tmp_path) as n:
         assert n == 2
@@ -101,9 +112,25 @@ def _cgroup(tmp_path, own: str, files: dict[str, str]):
         ),
         ("1:cpu:/\n", {"cpu/cpu.cfs_quota_us": "-1", "cpu/cpu.cfs_period_us": "100000"}, None),
         ("0::/job\n", {}, None),  # no cpu controller there: the machine's cores
+        # a slice's cap above the process's own cgroup (systemd CPUQuota=, a system container)
+        (
+            "0::/user.slice/session.scope\n",
+            {"user.slice/cpu.max": "200000 100000", "user.slice/session.scope/cpu.max": "max 100000"},
+            2,
+        ),
+        ("0::/a/b\n", {"a/cpu.max": "400000 100000", "a/b/cpu.max": "300000 100000"}, 3),  # the smallest
+        ("1:cpu:/\n", {"cpu/cpu.cfs_quota_us": "100000", "cpu/cpu.cfs_period_us": "0"}, None),  # unreadable
     ],
 )
 def test_the_slot_count_honours_a_cgroup_cpu_quota(tmp_path, monkeypatch, own, files, cores):
-    monkeypatch.setattr(os, "cpu_count", lambda: 64)
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: set(range(64)))
     root, self_cgroup = _cgroup(tmp_path, own, files)
     assert follow.machine_cores(root, self_cgroup) == (cores or 64)
+
+
+@pytest.mark.unit
+def test_the_slot_count_is_the_cores_this_process_may_run_on(tmp_path, monkeypatch):
+    monkeypatch.setattr(os, "cpu_count", lambda: 64)  # the host's
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0, 1})  # a cpuset or taskset's
+    root, self_cgroup = _cgroup(tmp_path, "0::/job\n", {})
+    assert follow.machine_cores(root, self_cgroup) == 2
