@@ -427,6 +427,7 @@ def cmd_status(args: argparse.Namespace) -> int:
     from jobs.status import (
         all_runs,
         format_agents_by_games,
+        format_sweep_progress,
         format_sweep_table,
         format_table,
         run_status,
@@ -461,6 +462,7 @@ def cmd_status(args: argparse.Namespace) -> int:
             print(f"\nsweep {name}: {len(found.cells)} cells")
         values = {cell: cell_values(Path(args.runs), cell) for cell in found.cells}
         print(format_sweep_table(statuses, list(found.cells), values))
+        print(format_sweep_progress(statuses, list(found.cells)))
         items = {cell: cell_items(Path(args.runs), cell) for cell in found.cells}
         grid = format_agents_by_games(statuses, items)
         if grid is not None:

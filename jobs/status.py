@@ -439,6 +439,27 @@ def format_sweep_table(
     return "\n".join("  ".join(c.ljust(w) for c, w in zip(r, widths, strict=True)).rstrip() for r in rows)
 
 
+def format_sweep_progress(statuses: list[RunStatus], cells: list[str]) -> str:
+    """The whole sweep's agent steps done of all, and when the rest would be done at the speed
+    its running runs train at together now (the same number running at once till the end): what
+    a user sizes a multi-hour sweep by, where each run's ETA says only when that run ends."""
+    mine = [s for s in statuses if s.experiment in set(cells)]
+    total = sum(s.total_steps for s in mine)
+    done = sum(s.total_steps if s.state in COMPLETE_STATES else min(s.step, s.total_steps) for s in mine)
+    line = f"agent steps: {done:,} of {total:,} ({100 * done / total:.0f}%)" if total else "agent steps: -"
+    left = total - done
+    running = [s for s in mine if s.state == "running" and s.steps_per_s]
+    if left and running:
+        rate = sum(s.steps_per_s or 0.0 for s in running)
+        line += (
+            f"; {len(running)} running at {rate:.0f} steps/s together: the other {left:,} in about "
+            f"{format_duration(left / rate)} at that speed"
+        )
+    elif left:
+        line += f"; {left:,} left, none running"
+    return line
+
+
 def format_table(statuses: list[RunStatus]) -> str:
     header = [
         "experiment",

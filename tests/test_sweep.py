@@ -341,3 +341,28 @@ def test_a_sweep_refusal_never_echoes_a_control_character(tmp_path, sweep):
     value after it went through shown()): every echoed piece of SWEEP is shown()."""
     err = _refused(tmp_path, sweep)
     assert not any(ch in err for ch in "\x01\x07\x1b\x85"), repr(err)
+
+
+@pytest.mark.unit
+def test_a_sweeps_progress_line_sums_its_runs_and_sizes_the_rest_at_the_running_speed():
+    from jobs.status import RunStatus, format_sweep_progress
+
+    def status(exp: str, state: str, step: int, steps_per_s: float | None = None) -> RunStatus:
+        return RunStatus(exp, 0, state, step, 1000, None, "1", "1", None, steps_per_s, None, None)
+
+    statuses = [
+        status("s.a", "finished", 1000),
+        status("s.a", "pruned", 400),  # stopped by its pruner: nothing left of it
+        status("s.b", "running", 500, 2.0),
+        status("s.b", "running", 100, 3.0),
+        status("s.c", "queued", 0),
+        status("other", "running", 0, 50.0),  # not the sweep's
+    ]
+    line = format_sweep_progress(statuses, ["s.a", "s.b", "s.c"])
+    # 1000 + 1000 + 500 + 100 + 0 of 5 x 1000; the other 2,400 at 5 steps/s: 480 s
+    assert line == (
+        "agent steps: 2,600 of 5,000 (52%); 2 running at 5 steps/s together: the other 2,400 in about "
+        "8m00s at that speed"
+    )
+    idle = format_sweep_progress([status("s.c", "queued", 0)], ["s.c"])
+    assert idle == "agent steps: 0 of 1,000 (0%); 1,000 left, none running"
