@@ -444,8 +444,13 @@ def format_sweep_progress(statuses: list[RunStatus], cells: list[str]) -> str:
     its running runs train at together now (the same number running at once till the end): what
     a user sizes a multi-hour sweep by, where each run's ETA says only when that run ends."""
     mine = [s for s in statuses if s.experiment in set(cells)]
-    total = sum(s.total_steps for s in mine)
-    done = sum(s.total_steps if s.state in COMPLETE_STATES else min(s.step, s.total_steps) for s in mine)
+    # a run stopped at its budget or by a pruner ends where it stopped: that is all of it
+    stopped = ("budget", "pruned")
+    ends = [min(s.step, s.total_steps) if s.state in stopped else s.total_steps for s in mine]
+    total = sum(ends)
+    done = sum(
+        end if s.state in COMPLETE_STATES else min(s.step, end) for s, end in zip(mine, ends, strict=True)
+    )
     line = f"agent steps: {done:,} of {total:,} ({100 * done / total:.0f}%)" if total else "agent steps: -"
     left = total - done
     running = [s for s in mine if s.state == "running" and s.steps_per_s]

@@ -359,9 +359,9 @@ def test_a_sweeps_progress_line_sums_its_runs_and_sizes_the_rest_at_the_running_
         status("other", "running", 0, 50.0),  # not the sweep's
     ]
     line = format_sweep_progress(statuses, ["s.a", "s.b", "s.c"])
-    # 1000 + 1000 + 500 + 100 + 0 of 5 x 1000; the other 2,400 at 5 steps/s: 480 s
+    # 1000 + 400 + 500 + 100 + 0 of 4 x 1000 + 400; the other 2,400 at 5 steps/s: 480 s
     assert line == (
-        "agent steps: 2,600 of 5,000 (52%); 2 running at 5 steps/s together: the other 2,400 in about "
+        "agent steps: 2,000 of 4,400 (45%); 2 running at 5 steps/s together: the other 2,400 in about "
         "8m00s at that speed"
     )
     idle = format_sweep_progress([status("s.c", "queued", 0)], ["s.c"])
