@@ -15,7 +15,7 @@ import sys
 from pathlib import Path
 
 from jobs.catalogue import SpecError, load_experiment, parse_overrides
-from jobs.inputs import _shown, parse_max_running, parse_seed, parse_seeds, runs_root_of
+from jobs.inputs import _shown, parse_max_running, parse_seed, parse_seeds, runs_root_of, seeds_text
 
 EXIT_USAGE = 2
 CANCEL_WAIT_S = 120.0  # for a local attempt to write its checkpoint after SIGTERM
@@ -182,9 +182,10 @@ def _submit_checked(
         _write_sweep_records(runs_root, sweep, specs, overrides, {(s.name, s.seed) for s in pending})
         cells = len({s.spec.name for s in submitted})
         ids = sorted({str(s.job.job_id).split("_")[0] for s in submitted})
+        runs_text = "1 run" if len(submitted) == 1 else f"{len(submitted)} runs"
         print(
-            f"submitted sweep {sweep.name}: {len(submitted)} runs ({cells} of {len(sweep.cells)} cells x "
-            f"{len(seeds)} seeds; {finished_n} finished or at their budget) as {cluster} job "
+            f"submitted sweep {sweep.name}: {runs_text} ({cells} of {len(sweep.cells)} cells x "
+            f"{seeds_text(len(seeds))}; {finished_n} finished or at their budget) as {cluster} job "
             f"{ids[0] if len(ids) == 1 else ', '.join(ids)}"
             + (f", at most {max_running} at once" if max_running else "")
         )

@@ -40,6 +40,11 @@ def parse_seeds(text: str) -> list[int]:
     return seeds
 
 
+def seeds_text(n: int) -> str:
+    """``n`` seeds as a message says it: "1 seed", never "1 seeds"."""
+    return "1 seed" if n == 1 else f"{n} seeds"
+
+
 def parse_seed(text: str) -> int:
     """``SEED``: plain ASCII digits, below 2^31 (``"²".isdigit()`` is true in Python, and
     ``int()`` takes ``+3``, ``0_0`` and other scripts' digits): the one reading of a seed, for

@@ -49,7 +49,7 @@ from dqn_core.spec import shown
 from jobs import follow, ledger
 from jobs import submit as sub
 from jobs.catalogue import SpecError, load_experiment, overlap, parse_overrides
-from jobs.inputs import parse_max_running, parse_seeds, runs_root_of
+from jobs.inputs import parse_max_running, parse_seeds, runs_root_of, seeds_text
 from jobs.spec import NAME_MAX_CHARS, NAME_PATTERN, ExperimentSpec
 from jobs.status import job_info, run_live_state, run_status, same_process, slurm_state, target_steps
 from jobs.submit import newest_step
@@ -1114,9 +1114,9 @@ def full_steps(cfg: Config) -> tuple[int, str]:
     cells = cfg.grid_size()
     full = (cells if cells is not None else cfg.trials) * len(cfg.seeds) * cfg.rungs[-1]
     what = (
-        f"the full grid ({cells} cells x {len(cfg.seeds)} seeds to {cfg.rungs[-1]:,} steps)"
+        f"the full grid ({cells} cells x {seeds_text(len(cfg.seeds))} to {cfg.rungs[-1]:,} steps)"
         if cells is not None
-        else f"{cfg.trials} trials x {len(cfg.seeds)} seeds to {cfg.rungs[-1]:,} steps, none pruned"
+        else f"{cfg.trials} trials x {seeds_text(len(cfg.seeds))} to {cfg.rungs[-1]:,} steps, none pruned"
     )
     return full, what
 

@@ -18,6 +18,7 @@ from dqn_core import checkpoint as ckpt_io
 from dqn_core.metrics import atomic_write_text, format_duration
 from dqn_core.run_folder import RunFolder, find_runs
 from jobs import follow, ledger
+from jobs.inputs import seeds_text
 from jobs.processes import (  # noqa: F401  (squeue_snapshot and the rest importable from here as before)
     NEVER_RUNS,
     TASK_FILE,
@@ -430,7 +431,7 @@ def format_sweep_table(
                 str(len(mine)),
                 *(str(count[k]) for k in SWEEP_COLUMNS),
                 str(max((s.step for s in mine), default=0)),
-                f"{sum(means) / len(means):.1f} ({len(means)} seeds)" if means else "-",
+                f"{sum(means) / len(means):.1f} ({seeds_text(len(means))})" if means else "-",
                 str(sum(waiting)) if waiting else "-",
                 values.get(cell, "-"),
             ]

@@ -236,7 +236,7 @@ def test_the_decision_promotes_prunes_samples_next_and_does_nothing_twice(tmp_pa
     lines = s.status_lines(tmp_path / "runs", cfg.search, backend=_Steps())
     assert lines[1].split()[:6] == ["trial", "state", "rung", "@100", "@200", "steps"]
     assert any(ln.startswith("best: trial 0 ") and "30 at rung 1 (200 steps)" in ln for ln in lines), lines
-    assert "against 1,200 for 6 trials x 1 seeds to 200 steps, none pruned" in lines[-2]
+    assert "against 1,200 for 6 trials x 1 seed to 200 steps, none pruned" in lines[-2]
 
 
 @pytest.mark.unit
@@ -457,7 +457,7 @@ def test_a_local_cartpole_search_prunes_at_the_first_rung_and_promotes_to_the_se
     )  # fmt: skip
     assert status.returncode == 0, status.stderr
     assert status.stdout.count("\n") >= 9 and "best: trial " in status.stdout
-    assert "against 18,000 for 6 trials x 1 seeds to 3,000 steps, none pruned" in status.stdout
+    assert "against 18,000 for 6 trials x 1 seed to 3,000 steps, none pruned" in status.stdout
     plain = subprocess.run(
         [sys.executable, "-m", "jobs", "status", "--runs", str(runs)],
         capture_output=True, text=True, cwd=ROOT, timeout=120,
@@ -486,7 +486,7 @@ def test_a_local_cartpole_search_prunes_at_the_first_rung_and_promotes_to_the_se
     best, _, score = s.best_trial(s.read_config(folder), trials)
     assert f"Best configuration: trial {best['number']}," in section
     assert f"{score:.4g} at 3,000 steps." in section
-    assert "against 18,000 for 6 trials x 1 seeds to 3,000 steps, none pruned" in section
+    assert "against 18,000 for 6 trials x 1 seed to 3,000 steps, none pruned" in section
     assert (results / "plots" / f"search-{name}.png").stat().st_size > 10_000
     again = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=120)
     assert again.returncode == 0 and "(resumed)" in again.stdout and "training to" not in again.stdout

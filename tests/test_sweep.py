@@ -106,7 +106,7 @@ def test_a_local_sweep_trains_is_evaluated_as_it_goes_and_resumes_cell_by_cell(t
     runs, results = tmp_path / "runs", tmp_path / "results"
     out = _submit(runs, results, "agent.learning_rate=1e-3,5e-4")
     assert out.returncode == 0, out.stdout + out.stderr
-    assert "submitted sweep smoke-ram.sweep-lr: 2 runs (2 of 2 cells x 1 seeds" in out.stdout
+    assert "submitted sweep smoke-ram.sweep-lr: 2 runs (2 of 2 cells x 1 seed" in out.stdout
     assert "at most 1 at once" in out.stdout
     cells = ["smoke-ram.lr1e-3", "smoke-ram.lr5e-4"]
     for cell in cells:
@@ -142,7 +142,7 @@ def test_a_local_sweep_trains_is_evaluated_as_it_goes_and_resumes_cell_by_cell(t
     assert "sweep smoke-ram.sweep-lr: 2 cells" in status
     cell_lines = status.split("sweep smoke-ram.sweep-lr: 2 cells")[1].splitlines()
     line = next(ln for ln in cell_lines if ln.startswith("smoke-ram.lr5e-4  "))
-    assert line.split()[:6] == ["smoke-ram.lr5e-4", "1", "1", "0", "0", "0"] and "(1 seeds)" in line
+    assert line.split()[:6] == ["smoke-ram.lr5e-4", "1", "1", "0", "0", "0"] and "(1 seed)" in line
     # the same sweep again: nothing to do; a value added: only its cell
     again = _submit(runs, results, "agent.learning_rate=1e-3,5e-4")
     assert again.returncode == 0, again.stdout + again.stderr
@@ -154,7 +154,7 @@ def test_a_local_sweep_trains_is_evaluated_as_it_goes_and_resumes_cell_by_cell(t
     }
     more = _submit(runs, results, "agent.learning_rate=1e-3,5e-4,2e-4", "--follow", "0")
     assert more.returncode == 0, more.stdout + more.stderr
-    assert "1 runs (1 of 3 cells x 1 seeds; 2 finished or at their budget)" in more.stdout
+    assert "1 run (1 of 3 cells x 1 seed; 2 finished or at their budget)" in more.stdout
     assert (runs / "smoke-ram.lr2e-4" / "seed-0" / "checkpoints" / "step-0000003000").is_dir()
     assert {p: p.stat().st_mtime_ns for p in before} == before  # no finished run folder touched
     # a cell's folder holding other science is refused, naming the field, nothing submitted
