@@ -138,6 +138,7 @@ def analyze(
     report = AnalyzeReport()
     device = pick_device("auto")
     workers = workers or len(os.sched_getaffinity(0))
+    usable = slots_usable(device, workers)  # the slots each checkpoint's evaluation asks for
     runs = runs_of(runs_root, experiment, seed)
     if not runs:
         raise FileNotFoundError(f"no runs of {experiment!r} under {runs_root}")
@@ -173,7 +174,6 @@ def analyze(
         for n, (c, summary_path, episodes_path) in enumerate(todo, start=1):
             keys = checkpoint_keys(spec, c, protocol)
             if not episodes_path.exists():
-                usable = slots_usable(device, workers)
                 with slot(usable) if slot is not None else contextlib.nullcontext(None) as held:
                     net, _ = load_network(spec, ck.load_torch(c, "model", device), device)
                     episodes = _evaluate_with_progress(

@@ -96,27 +96,31 @@ def _cgroup_quota(root: Path, own: Path) -> float | None:
     try:
         for line in own.read_text().splitlines():
             hierarchy, controllers, path = line.split(":", 2)
-            if hierarchy == "0" and not controllers:  # v2: "max 100000" or "200000 100000"
-                base, files = root, ("cpu.max",)
-            elif "cpu" in controllers.split(","):  # v1: the quota is -1 when not capped
-                base, files = root / controllers, ("cpu.cfs_quota_us", "cpu.cfs_period_us")
-            else:
+            v2 = hierarchy == "0" and not controllers
+            if not v2 and "cpu" not in controllers.split(","):
                 continue
-            folder = base / path.lstrip("/")
-            while True:  # up to the hierarchy's root (a container sees its own cgroup as the root)
-                if (folder / files[0]).exists():
-                    if len(files) == 1:
-                        quota, period = (folder / files[0]).read_text().split()
-                    else:
-                        quota, period = ((folder / f).read_text().strip() for f in files)
-                    if quota != "max" and int(quota) > 0:
-                        quotas.append(int(quota) / int(period))
-                if folder == base or base not in folder.parents:
-                    break
-                folder = folder.parent
+            base = root if v2 else root / controllers
+            mine = base / path.lstrip("/")
+            # up to the hierarchy's root (a container sees its own cgroup as the root)
+            for folder in [mine, *(p for p in mine.parents if p == base or base in p.parents)]:
+                quota = _quota_in(folder, v2)
+                if quota is not None:
+                    quotas.append(quota)
     except (OSError, ValueError, ZeroDivisionError):
         pass  # no cgroup, or a layout not known here: what was read, or the machine's cores
     return min(quotas) if quotas else None
+
+
+def _quota_in(folder: Path, v2: bool) -> float | None:
+    """One cgroup's CPU quota in cores: v2 ``cpu.max`` ("max 100000" or "200000 100000"), v1
+    ``cpu.cfs_quota_us`` over ``cpu.cfs_period_us`` (-1: not capped); None where it has none."""
+    if not (folder / ("cpu.max" if v2 else "cpu.cfs_quota_us")).exists():
+        return None
+    if v2:
+        quota, period = (folder / "cpu.max").read_text().split()
+    else:
+        quota, period = ((folder / f).read_text().strip() for f in ("cpu.cfs_quota_us", "cpu.cfs_period_us"))
+    return None if quota == "max" or int(quota) <= 0 else int(quota) / int(period)
 
 
 @contextlib.contextmanager

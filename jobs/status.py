@@ -444,7 +444,8 @@ def format_sweep_progress(statuses: list[RunStatus], cells: list[str]) -> str:
     """The whole sweep's agent steps done of all, and when the rest would be done at the speed
     its running runs train at together now (the same number running at once till the end): what
     a user sizes a multi-hour sweep by, where each run's ETA says only when that run ends."""
-    mine = [s for s in statuses if s.experiment in set(cells)]
+    wanted = set(cells)
+    mine = [s for s in statuses if s.experiment in wanted]
     # a run stopped at its budget or by a pruner ends where it stopped: that is all of it
     stopped = ("budget", "pruned")
     ends = [min(s.step, s.total_steps) if s.state in stopped else s.total_steps for s in mine]
