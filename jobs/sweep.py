@@ -221,14 +221,39 @@ def _float_text(value: float) -> str:
     return f"{'-' if sign else ''}{mantissa}e{exponent + len(digits) - 1}"
 
 
-def variant_name(experiment: str, cell: list[tuple[str, Any]]) -> str:
-    """The readable name, or ``<experiment>.<digest>`` where that would break the name rules."""
-    name = ".".join([experiment, *(_label(k, v) for k, v in cell)])
-    if len(name) <= NAME_MAX_CHARS and re.fullmatch(NAME_PATTERN, name):
-        return name
+def _fits(name: str) -> bool:
+    return len(name) <= NAME_MAX_CHARS and bool(re.fullmatch(NAME_PATTERN, name))
+
+
+def _digest(cell: list[tuple[str, Any]]) -> str:
     text = json.dumps([[k, v] for k, v in cell], sort_keys=True, separators=(",", ":"))
-    digest = hashlib.sha256(text.encode()).hexdigest()[:10]
-    return f"{experiment[: NAME_MAX_CHARS - 11]}.{digest}"
+    return hashlib.sha256(text.encode()).hexdigest()[:10]
+
+
+def plain_variant_name(experiment: str, cell: list[tuple[str, Any]]) -> str:
+    """The readable name, or ``<experiment>.<digest>`` where that would break the name rules
+    (every cell's name before game cells kept their game: :func:`variant_name`)."""
+    name = ".".join([experiment, *(_label(k, v) for k, v in cell)])
+    return name if _fits(name) else f"{experiment[: NAME_MAX_CHARS - 11]}.{_digest(cell)}"
+
+
+def variant_name(experiment: str, cell: list[tuple[str, Any]]) -> str:
+    """:func:`plain_variant_name`, except that a cell of a sweep over games always ends in its
+    game, ``<agent>.<game>``: the analysis across games finds the agent by that ending, so the
+    agent part is the same for every game, readable where it leaves room for the longest ROM
+    name, else ``<experiment>.<digest of the other keys>`` (a digest of the whole cell, as
+    before, split one agent into one agent per game, and nothing said why)."""
+    game = dict(cell).get("env.game")
+    if not (isinstance(game, str) and re.fullmatch(PLAIN_WORD, game)):
+        return plain_variant_name(experiment, cell)
+    from dqn_core.games import known_games
+
+    room = max(len(g) for g in (*known_games(), game)) + 1
+    rest = [(k, v) for k, v in cell if k != "env.game"]
+    agent = ".".join([experiment, *(_label(k, v) for k, v in rest)])
+    if not _fits(agent) or len(agent) + room > NAME_MAX_CHARS:
+        agent = f"{experiment[: NAME_MAX_CHARS - 11 - room]}.{_digest(rest)}"
+    return f"{agent}.{game}"
 
 
 def sweep_name(experiment: str, keys: list[str]) -> str:
@@ -316,7 +341,10 @@ def expand(experiment: str, text: str, overrides: list[str], runs_root: Path | N
         except SpecError as e:
             raise SpecError(f"SWEEP cell {_cell_text(keys, combo)}: {e}") from None
         read = [_at(spec, k) for k in keys]
-        name = variant_name(experiment, list(zip(keys, read, strict=True)))
+        named = list(zip(keys, read, strict=True))
+        name, before = variant_name(experiment, named), plain_variant_name(experiment, named)
+        if name != before and runs_root is not None and find_runs(runs_root, before):
+            name = before  # a cell submitted under its earlier name keeps its runs
         if name in names:
             raise SpecError(_same_values(keys, names[name], (combo, read), name))
         names[name] = (combo, read)

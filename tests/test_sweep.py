@@ -366,3 +366,40 @@ def test_a_sweeps_progress_line_sums_its_runs_and_sizes_the_rest_at_the_running_
     )
     idle = format_sweep_progress([status("s.c", "queued", 0)], ["s.c"])
     assert idle == "agent steps: 0 of 1,000 (0%); 1,000 left, none running"
+
+
+@pytest.mark.unit
+def test_a_game_sweep_with_a_long_name_keeps_each_cells_game_and_one_agent(tmp_path):
+    """Audit: a cell name over the name rules became ``<experiment>.<digest of the cell>``, so
+    its game was gone from its name and the analysis across games made one agent per game (no
+    games or aggregate tables, and nothing said why)."""
+    import pyarrow as pa
+
+    from analysis import across_games as ag
+
+    games = ["breakout", "montezuma_revenge", "pong"]
+    grid = f"env.max_episode_steps=27000 agent.mlp_hidden_sizes=[64,64] env.game={','.join(games)}"
+    s = sw.expand("smoke-ram", grid, [])
+    names = [c.name for c in s.cells]
+    assert all(len(n) <= 64 for n in names), names
+    assert [n.rpartition(".")[2] for n in names] == games
+    assert len({n.rpartition(".")[0] for n in names}) == 1  # one agent part for every game
+    rows = [{"experiment": n, "game": g} for n, g in zip(names, games, strict=True)]
+    agents = ag.group_agents(pa.Table.from_pylist(rows), names)
+    assert agents.multi_game() == [names[0].rpartition(".")[0]]
+    # another value of the other keys is another agent
+    other = sw.expand("smoke-ram", grid.replace("[64,64]", "[32,32]"), [])
+    assert {c.name.rpartition(".")[0] for c in other.cells}.isdisjoint({n.rpartition(".")[0] for n in names})
+    # short names read as before
+    assert [c.name for c in sw.expand("smoke-ram", "env.game=breakout,pong", []).cells] == [
+        "smoke-ram.breakout",
+        "smoke-ram.pong",
+    ]
+    # a cell already submitted under its earlier (whole-cell digest) name keeps its run folders
+    cell = [("agent.mlp_hidden_sizes", [64, 64]), ("env.max_episode_steps", 27000), ("env.game", "pong")]
+    before = sw.plain_variant_name("smoke-ram", cell)
+    assert before != names[2]
+    (tmp_path / before / "seed-0").mkdir(parents=True)
+    (tmp_path / before / "seed-0" / "spec.json").write_text("{}")
+    kept = [c.name for c in sw.expand("smoke-ram", grid, [], tmp_path).cells]
+    assert kept == [*names[:2], before]
