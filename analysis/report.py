@@ -864,6 +864,8 @@ def _agent_section(
     need = {"budget_steps", "agent", "over", *AGGREGATE_STATISTICS}
     agg = aggregate.to_pylist() if aggregate is not None and need <= set(aggregate.column_names) else []
     mine = _newest_first(agg, [i for i, r in enumerate(agg) if r["agent"] == agent])
+    rows = _newest_first(data, rows)
+    top = data[rows[0]]["budget_steps"]
     if aggregate is not None and mine:
         top = agg[mine[0]]["budget_steps"]
         out.append(f"<h4>Human-normalised score over games at {top:,} agent steps</h4>")
@@ -877,10 +879,28 @@ def _agent_section(
     else:
         note = "No aggregate over games (RESULTS/compare/aggregate.parquet): run make compare."
         out.append(f'<p class="note">{note}</p>')
-    rows = _newest_first(data, rows)
-    top = data[rows[0]]["budget_steps"]
+    at_top = [i for i in rows if data[i]["budget_steps"] == top]
+    if not at_top:  # the aggregate's budget has no row here (tables of two compares): the newest
+        top = data[rows[0]]["budget_steps"]
+        at_top = [i for i in rows if data[i]["budget_steps"] == top]
     out.append(f"<h4>Per game at {top:,} agent steps</h4>")
-    out.append(_games_table(games, [i for i in rows if data[i]["budget_steps"] == top]))
+    out.append(_games_table(games, at_top))
+    newest = {}
+    for i in rows:  # newest first: each game's first row is its newest budget
+        newest.setdefault(data[i]["game"], data[i]["budget_steps"])
+    missing = [g for g in sorted(member) if g not in {data[i]["game"] for i in at_top}]
+    if missing:
+        short = ", ".join(f"{g} (newest {newest[g]:,})" for g in missing)
+        out.append(f'<p class="note">Not at {top:,} agent steps: {_e(short)}; every budget below.</p>')
+    later = sorted({data[i]["budget_steps"] for i in rows if data[i]["budget_steps"] > top})
+    if later:
+        reached = ", ".join(
+            f"{b:,} ({', '.join(sorted(data[i]['game'] for i in rows if data[i]['budget_steps'] == b))})"
+            for b in later
+        )
+        out.append(
+            f'<p class="note">Budgets not every game has reached yet: {_e(reached)}; every budget below.</p>'
+        )
     out.append(
         '<p class="note">Raw: the IQM and mean over seeds of each seed&#x27;s mean evaluation reward, in '
         "the game&#x27;s own points; human-normalised with the random and human reference scores beside "

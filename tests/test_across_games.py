@@ -177,3 +177,29 @@ def test_an_experiment_of_other_science_is_an_agent_of_its_own(results):
 def test_rows_before_the_game_column_take_their_experiments_game():
     t = pa.table({"experiment": ["cp", "cp", "old"], "game": [None, "cartpole", None]})
     assert tables._with_game(t)["game"].to_pylist() == ["cartpole", "cartpole", "breakout"]
+
+
+def test_the_report_names_the_games_a_newer_budget_leaves_out(results):
+    """Audit: the per-game table stood at the newest budget, where only the games trained that
+    far have rows: a game still training vanished from it, and nothing said so."""
+    from analysis import report
+
+    for seed, mean in REWARDS["a.breakout"].items():  # breakout alone trains on to 2,000 steps
+        table = pa.Table.from_pylist([_row("a.breakout", seed, 2000, mean)], schema=tables.SUMMARY_SCHEMA)
+        folder = tables.partition_dir(results, "summary", "a.breakout", seed)
+        assert tables.write_once(table, folder / tables.file_name(2000, PROTOCOL_ID))
+    experiments = ["a.breakout", "a.pong", "a.freeway"]
+    compare(results, experiments, "steps", PROTOCOL_ID)
+    section = report._games_section(results, report._compare_tables(results / "compare"), experiments)
+    assert section is not None
+    html = section.html
+    # the per-game table stands at the aggregate's budget, with every game, and names the newer one
+    assert "Per game at 1,000 agent steps" in html and "over games at 1,000 agent steps" in html
+    per_game = html.split("Per game at 1,000 agent steps")[1].split("</table>")[0]
+    assert all(f">{g}<" in per_game for g in ("breakout", "pong", "freeway"))
+    assert "Budgets not every game has reached yet: 2,000 (breakout)" in html
+    # without an aggregate the table stands at the newest budget and names the games not there
+    (results / "compare" / "aggregate.parquet").unlink()
+    html = report._games_section(results, report._compare_tables(results / "compare"), experiments).html
+    assert "Per game at 2,000 agent steps" in html
+    assert "Not at 2,000 agent steps: freeway (newest 1,000), pong (newest 1,000)" in html
