@@ -229,7 +229,8 @@ def aggregate_tables(scored: Scored, agents: Agents) -> tuple[pa.Table, pa.Table
     games differ, a "shared" row is over the games every one of them has, and the pairs are
     always over the games both have."""
     names = agents.multi_game()
-    everyone = agents.shared_games(names)
+    unscored = set(unscored_games(agents))  # left out of every score, so of "shared" too
+    everyone = [g for g in agents.shared_games(names) if g not in unscored]
     rows, pairs = [], []
     for budget, by_agent in sorted(_per_game_scores(scored, agents).items()):
         for agent in names:
@@ -239,7 +240,7 @@ def aggregate_tables(scored: Scored, agents: Agents) -> tuple[pa.Table, pa.Table
             shared = {g: per_game[g] for g in everyone if g in per_game}
             if (
                 len(names) > 1
-                and set(everyone) != set(agents.members[agent])
+                and set(everyone) != set(agents.members[agent]) - unscored
                 and len(shared) == len(everyone) > 0
             ):
                 rows.append(_aggregate_row(budget, agent, "shared", shared))
@@ -274,11 +275,12 @@ def profile_scores(scored: Scored, agents: Agents, budget: int | None = None) ->
     ``budget``) and ``{agent: [scores of each game]}`` there, for the performance profile."""
     per = _per_game_scores(scored, agents)
     names = agents.multi_game()
+    unscored = set(unscored_games(agents))  # never in the scores: no reference to normalise by
     complete = [
         b
         for b, by_agent in per.items()
         if (budget is None or b <= budget)
-        and all(set(by_agent.get(a, {})) == set(agents.members[a]) for a in names)
+        and all(set(by_agent.get(a, {})) == set(agents.members[a]) - unscored for a in names)
     ]
     if not complete:
         return 0, {}

@@ -549,6 +549,13 @@ def across_games_tables(
     from analysis import plots  # matplotlib: imported where a plot is drawn
 
     agents = ag.group_agents(summary, experiments, stored_science(out.parent, experiments))
+    # these tables and plots are this compare's, of exactly its experiments: an earlier
+    # compare's (other experiments) would be shown by the report as this one's
+    for name in ("games", "aggregate", "agents-improvement"):
+        for suffix in (".parquet", ".csv", ".md"):
+            (out / f"{name}{suffix}").unlink(missing_ok=True)
+    for old in plots_dir.glob("profile-games-*.png") if plots_dir.is_dir() else []:
+        old.unlink(missing_ok=True)
     if not agents.multi_game():
         return ""
     scored = seed_scores(summary, ag.member_experiments(agents), "steps")

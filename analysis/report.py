@@ -806,7 +806,13 @@ def _games_section(results_root: Path, compare: dict[str, pa.Table], experiments
     if not rows:
         return None
     data = games.to_pylist()
-    agents = list(dict.fromkeys(data[i]["agent"] for i in rows))
+    played: dict[str, set[str]] = {}
+    for i in rows:
+        played.setdefault(data[i]["agent"], set()).add(data[i]["game"])
+    agents = [a for a, g in played.items() if len(g) >= 2]  # of this page's experiments
+    rows = [i for i in rows if data[i]["agent"] in agents]
+    if not agents:
+        return None
     folder = results_root / "plots"
     names = sorted(p.name for p in folder.glob("profile-games-*.png")) if folder.is_dir() else []
     profiles = [f"plots/{n}" for n in names]

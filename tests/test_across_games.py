@@ -153,16 +153,37 @@ def test_the_literature_table_normalises_each_experiment_by_its_own_game(results
 
 
 def test_a_game_without_reference_scores_is_left_out_of_the_aggregates_and_named(results):
-    row = {**_row("a.pong", 0, 1000, 500.0), "checkpoint_sha256": "p", "game": "pooyan"}
-    row["human_normalized_mean"] = float("nan")
-    table = pa.Table.from_pylist([row], schema=tables.SUMMARY_SCHEMA)
-    assert tables.write_once(table, tables.partition_dir(results, "summary", "a.pooyan", 0) / "x.parquet")
-    md = compare(results, [*REWARDS, "a.pooyan"], "steps", PROTOCOL_ID)
-    own = next(
-        r for r in pq.read_table(results / "compare" / "aggregate.parquet").to_pylist() if r["agent"] == "a"
-    )
+    """Both agents also ran pooyan (no reference scores): it is left out and named, and (audit)
+    no longer takes the profile over games and the "shared" rows with it."""
+    for agent in ("a", "b"):
+        row = {**_row("a.pong", 0, 1000, 500.0), "checkpoint_sha256": f"p{agent}", "game": "pooyan"}
+        row["human_normalized_mean"] = float("nan")
+        table = pa.Table.from_pylist([row], schema=tables.SUMMARY_SCHEMA)
+        folder = tables.partition_dir(results, "summary", f"{agent}.pooyan", 0)
+        assert tables.write_once(table, folder / "x.parquet")
+    md = compare(results, [*REWARDS, "a.pooyan", "b.pooyan"], "steps", PROTOCOL_ID)
+    rows = pq.read_table(results / "compare" / "aggregate.parquet").to_pylist()
+    own = next(r for r in rows if (r["agent"], r["over"]) == ("a", "own"))
     assert own["games"] == "breakout,freeway,pong" and own["iqm"] == pytest.approx(0.625)
     assert "Left out (no random and human reference scores): pooyan" in md
+    assert next(r for r in rows if (r["agent"], r["over"]) == ("a", "shared"))["games"] == "breakout,pong"
+    assert [p.name for p in (results / "plots").glob("profile-games-*.png")] == [
+        "profile-games-a-vs-b-steps-1000.png"
+    ]
+
+
+def test_a_compare_of_other_experiments_removes_the_last_ones_tables_across_games(results):
+    """Audit: a compare without a multi-game agent left the last compare's games, aggregate and
+    profile over games in place, and the report showed them as this compare's."""
+    compare(results, list(REWARDS), "steps", PROTOCOL_ID)
+    assert (results / "compare" / "games.parquet").is_file()
+    compare(results, ["a.breakout", "solo"], "steps", PROTOCOL_ID)
+    left = [
+        p.name
+        for p in (results / "compare").glob("*")
+        if p.stem in ("games", "aggregate", "agents-improvement")
+    ]
+    assert left == [] and not list((results / "plots").glob("profile-games-*.png"))
 
 
 def test_an_experiment_of_other_science_is_an_agent_of_its_own(results):
@@ -203,3 +224,5 @@ def test_the_report_names_the_games_a_newer_budget_leaves_out(results):
     html = report._games_section(results, report._compare_tables(results / "compare"), experiments).html
     assert "Per game at 2,000 agent steps" in html
     assert "Not at 2,000 agent steps: freeway (newest 1,000), pong (newest 1,000)" in html
+    # a page of one of the agent's games has no section across games (it showed "1 games")
+    assert report._games_section(results, report._compare_tables(results / "compare"), ["a.breakout"]) is None
