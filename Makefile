@@ -19,7 +19,7 @@ RUNS ?= runs
 RESULTS ?= results
 EPISODES ?= 100
 EXPS ?=
-BY ?= lives
+BY ?=
 STAT ?= iqm
 PROFILE_AT ?=
 MAX_EPISODE_STEPS ?=
@@ -53,7 +53,7 @@ help:
 	@echo "make submit EXP=<experiment> [SEED=n | SEEDS=0-4] [OVERRIDES='a.b=v ...'] [CLUSTER=auto|local|slurm|debug] [WAIT=1] [RUNS=runs/]"
 	@echo "make status | make logs EXP=.. SEED=.. | make cancel EXP=.. [SEED=..]"
 	@echo "make search EXP=.. SPACE='key=a,b key2=log:lo..hi' TRIALS=N [SEEDS MAX_RUNNING OVERRIDES PRUNER=sha|hyperband|median|none SAMPLER=tpe|random|grid RUNGS=s1,s2 NAME WAIT=1] | make status SEARCH=<name>"
-	@echo "make analyze EXP=.. | make compare EXPS='a b' [BY=lives|steps|hours] [STAT=iqm|mean] [PAIRS='x:y ...'] | make videos EXP=.."
+	@echo "make analyze EXP=.. | make compare EXPS='a b' [BY=lives|steps|hours: lives for one game, steps for several] [STAT=iqm|mean] [PAIRS='x:y ...'] | make videos EXP=.."
 	@echo "make publish EXPS='a b' | SWEEP=<name> [PUBLISHED=results/published] [KEEP=all|'a b'] [DROP=all|'a b'] [PARTIAL=1] [PAIRS='x:y ...']"
 	@echo "make report [RESULTS=results] [RUNS=runs] [EXPS='a b'] (RESULTS/report/index.html: one page, opens from disk)"
 	@echo "make test | make test-unit (the quick tier) | make lint | make slurm-up | make bench | make check-node [EXP=..] [CLUSTER=slurm]"

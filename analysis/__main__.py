@@ -269,23 +269,51 @@ def cmd_compare(args: argparse.Namespace) -> int:
     experiments = args.exps.split()
     if not experiments:
         raise UsageError('EXPS is required, e.g. EXPS="ram-50k-buffer image-50k-buffer"')
-    if args.by not in BUDGETS:
+    if args.by not in ("", *BUDGETS):
         raise UsageError(f"BY={args.by!r}: choose one of {', '.join(BUDGETS)}")
     _stat(args)
     profile_at = _budget(args.profile_at)
     pairs = _pairs(args.pairs, experiments)
     protocol = _protocol(args)
     _folder(args.results, "RESULTS", "results", writable=True)
+    args.by = _by(args.by, Path(args.results), experiments, protocol.protocol_id)
     try:
         options = {"stat": args.stat, "profile_at": profile_at, "pairs": pairs}
         print(compare(Path(args.results), experiments, args.by, protocol.protocol_id, **options))
     except LookupError as e:
         asked = f"EPISODES={protocol.episodes} MAX_EPISODE_STEPS={protocol.max_episode_steps}"
         raise UsageError(f"{e} (under {asked}{_protocols_there(Path(args.results), experiments)})") from None
+    except ValueError as e:  # PAIRS of two games
+        raise UsageError(str(e)) from None
     summary = tables.read(Path(args.results), "summary", protocol.protocol_id)
     plots.comparison_curves(summary, experiments, args.by, Path(args.results) / "plots")
     print(f"\nwritten under {args.results}/compare and {args.results}/plots")
     return 0
+
+
+def _by(by: str, results: Path, experiments: list[str], protocol_id: str) -> str:
+    """BY, or where it is not given the paper's training lives for experiments of one game and
+    agent steps for several: a life means another thing in each game, and in one without lives
+    (pong, freeway) a "life" is a whole game, so lives budgets do not line up across games."""
+    from analysis import across_games, tables
+
+    try:
+        games = set(
+            across_games.game_of_experiments(
+                tables.read(results, "summary", protocol_id), experiments
+            ).values()
+        )
+    except ValueError:  # an experiment of two games: compare says so
+        games = set()
+    if len(games) <= 1:
+        return by or "lives"
+    if by == "lives":
+        print(
+            f"warning: BY=lives across {len(games)} games ({', '.join(sorted(games))}): a training life is "
+            "another thing in each game (a whole game where it has no lives); BY=steps lines them up",
+            file=sys.stderr,
+        )
+    return by or "steps"
 
 
 def _budget(text: str | None) -> float | None:
@@ -441,7 +469,7 @@ def _refresh_compare(results: Path, args: argparse.Namespace) -> None:
     try:
         for by in BUDGETS:
             compare(results, experiments, by, protocol.protocol_id, stat=_stat(args), pairs=pairs)
-    except LookupError as e:
+    except (LookupError, ValueError) as e:
         print(f"warning: the compare tables were not rebuilt: {e}", file=sys.stderr)
 
 
@@ -519,7 +547,7 @@ def main(argv: list[str] | None = None) -> int:
     p = sub.add_parser("compare")
     p.add_argument("--exps", default="")
     p.add_argument("--runs", default="runs", help="where a SWEEP's variants are found")
-    p.add_argument("--by", default="lives")
+    p.add_argument("--by", default="")
     p.add_argument("--stat", default="iqm")
     p.add_argument("--profile-at", default="")
     p.add_argument("--pairs", default="", help="'x:y ...': the pairs of the improvement table")

@@ -481,9 +481,18 @@ def compare(
     summary = tables.read(results_root, "summary", protocol_id)
     science.refuse_mixed(summary, experiments, results_root)
     try:  # before anything is written: an experiment is of one game
-        ag.game_of_experiments(summary, experiments)
+        game_of = ag.game_of_experiments(summary, experiments)
     except ValueError as e:
         raise LookupError(str(e)) from None
+    across = [(x, y) for x, y in pairs or [] if x in game_of and y in game_of and game_of[x] != game_of[y]]
+    if across:
+        x, y = across[0]
+        raise ValueError(
+            f"PAIRS {x}:{y}: {x} is {game_of[x]} and {y} is {game_of[y]}, whose raw points do not compare; "
+            "pair experiments of one game (across games, compare/agents-improvement compares the agents on "
+            "human-normalised scores)"
+        )
+    one_game = len(set(game_of.values())) <= 1
     matched = matched_budgets(summary, experiments, by)
     at = common_budget(matched, experiments, profile_at)
     if at is None and profile_at is not None:  # before anything is written
@@ -511,7 +520,10 @@ def compare(
             for budget, exp, picks in seed_scores(summary, experiments, by)
             if budget == at
         }
-        plots.performance_profile_plot(scores, by, at, plots_dir)
+        if one_game:  # one threshold axis of raw points: across games, the profile over games
+            plots.performance_profile_plot(scores, by, at, plots_dir)
+        else:
+            (plots_dir / plots.profile_name(list(scores), by, at)).unlink(missing_ok=True)
         there = [r for r in improved.to_pylist() if r["budget_by"] == by and r["budget"] == at]
         paired = [e for e in experiments if any(e in (r["experiment_x"], r["experiment_y"]) for r in there)]
         if len(experiments) >= 2:

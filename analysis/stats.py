@@ -1,9 +1,9 @@
 """Statistics over runs (seeds), as rliable defines them (Agarwal et al., "Deep RL at the Edge
 of the Statistical Precipice", NeurIPS 2021).
 
-A score array is ``(n_runs,)`` (one task) or ``(n_runs, n_tasks)``; here the one task is
-Breakout and an experiment's runs are its seeds. Every interval is a 95% percentile bootstrap
-with a fixed seed: the same scores give the same interval.
+A score array is ``(n_runs,)`` (one task: an experiment's seeds on its game) or one array per
+game (the ``games_*`` functions: an agent's seeds on each of its games). Every interval is a
+95% percentile bootstrap with a fixed seed: the same scores give the same interval.
 
 - :func:`iqm`: the interquartile mean, the mean of the middle 50% of runs, as
   ``scipy.stats.trim_mean(x, 0.25)``: ``int(0.25 * n)`` runs cut from each end (so 1 to 3 runs

@@ -226,3 +226,33 @@ def test_the_report_names_the_games_a_newer_budget_leaves_out(results):
     assert "Not at 2,000 agent steps: freeway (newest 1,000), pong (newest 1,000)" in html
     # a page of one of the agent's games has no section across games (it showed "1 games")
     assert report._games_section(results, report._compare_tables(results / "compare"), ["a.breakout"]) is None
+
+
+def test_compare_across_games_defaults_to_steps_and_refuses_pairs_of_two_games(results, capsys):
+    """Audit: BY defaulted to training lives (a whole game in games without lives) across
+    games, PAIRS of two games compared raw points, and a raw profile drew them on one axis."""
+    from analysis.__main__ import main
+    from analysis.protocol import Protocol
+
+    base = ["compare", "--results", str(results), "--episodes", "1"]
+    pid = Protocol(episodes=1).protocol_id
+    for exp, seeds in REWARDS.items():  # the rows again, under the CLI's protocol
+        for seed, mean in seeds.items():
+            row = pa.Table.from_pylist(
+                [{**_row(exp, seed, 1000, mean), "protocol_id": pid}], schema=tables.SUMMARY_SCHEMA
+            )
+            folder = tables.partition_dir(results, "summary", exp, seed)
+            assert tables.write_once(row, folder / tables.file_name(1000, pid))
+    rc = main([*base, "--exps", "a.breakout a.pong", "--pairs", "a.breakout:a.pong"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "error: PAIRS a.breakout:a.pong: a.breakout is breakout and a.pong is pong" in err
+    assert "Traceback" not in err and not (results / "compare").exists()
+    assert main([*base, "--exps", "a.breakout a.pong"]) == 0
+    assert (results / "compare" / "by-steps.md").is_file() and not (
+        results / "compare" / "by-lives.md"
+    ).exists()
+    assert not list((results / "plots").glob("profile-a.breakout-vs-a.pong-*"))  # no raw profile
+    assert main([*base, "--exps", "a.breakout a.pong", "--by", "lives"]) == 0
+    assert "warning: BY=lives across 2 games (breakout, pong)" in capsys.readouterr().err
+    assert main([*base, "--exps", "a.breakout b.breakout"]) == 0  # one game: the paper's lives, as before
+    assert list((results / "plots").glob("profile-a.breakout-vs-b.breakout-at-*-lives.png"))
