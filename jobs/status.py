@@ -515,11 +515,16 @@ def _eval_cell(s: RunStatus) -> str:
 def format_agents_by_games(statuses: list[RunStatus], cells: dict[str, list[str]]) -> str | None:
     """A sweep over ``env.game`` as agents x games (None for any other sweep): a row per agent
     (the cell's other values), a column per game, each entry its seeds done of all and the
-    mean over seeds of their newest evaluated checkpoints. ``cells``: variant -> its cell's
-    ``key=value`` items, as ``variant.json`` records them."""
+    mean over seeds of their newest evaluated checkpoints, with how many seeds and at which
+    steps. ``cells``: variant -> its cell's ``key=value`` items, as ``variant.json`` records
+    them; a cell whose record is unreadable (no items) is named under the grid, not a reason to
+    drop it."""
     grid: dict[str, dict[str, str]] = {}
     games: list[str] = []
+    unread = [cell for cell, items in cells.items() if not items]
     for cell, items in cells.items():
+        if not items:
+            continue
         game = next((i.split("=", 1)[1].strip("\"'") for i in items if i.startswith("env.game=")), None)
         if game is None:
             return None
@@ -528,11 +533,21 @@ def format_agents_by_games(statuses: list[RunStatus], cells: dict[str, list[str]
             games.append(game)
         mine = [s for s in statuses if s.experiment == cell]
         done = sum(s.state in COMPLETE_STATES for s in mine)
-        means = [s.eval_mean for s in mine if s.eval_mean is not None]
-        score = f", eval {sum(means) / len(means):.1f}" if means else ""
+        evaluated = [
+            (s.eval_mean, s.eval_step) for s in mine if s.eval_mean is not None and s.eval_step is not None
+        ]
+        score = ""
+        if evaluated:
+            means, steps = [m for m, _ in evaluated], [t for _, t in evaluated]
+            at = f"{min(steps):,}" if min(steps) == max(steps) else f"{min(steps):,}-{max(steps):,}"
+            seeds = f"{len(means)} seed{'' if len(means) == 1 else 's'}"
+            score = f", eval {sum(means) / len(means):.1f} ({seeds} at {at})"
         grid.setdefault(agent, {})[game] = f"{done}/{len(mine)} done{score}"
     if len(games) < 2:
         return None
     rows = [["agent", *games]] + [[agent, *(by.get(g, "-") for g in games)] for agent, by in grid.items()]
     widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
-    return "\n".join("  ".join(c.ljust(w) for c, w in zip(r, widths, strict=True)).rstrip() for r in rows)
+    lines = ["  ".join(c.ljust(w) for c, w in zip(r, widths, strict=True)).rstrip() for r in rows]
+    if unread:
+        lines.append(f"not in the grid (no readable variant.json): {', '.join(unread)}")
+    return "\n".join(lines)

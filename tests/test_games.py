@@ -115,19 +115,22 @@ def test_a_sweep_over_games_shows_as_agents_by_games():
     }
     lines = format_agents_by_games(statuses, cells).splitlines()
     assert lines[0].split() == ["agent", "breakout", "pong"]
-    assert lines[1].split() == [
-        "agent.learning_rate=1e-3",
-        "1/1",
-        "done,",
-        "eval",
-        "2.0",
-        "1/2",
-        "done,",
-        "eval",
-        "-20.0",
-    ]
-    assert lines[2].split() == ["agent.learning_rate=1e-4", "1/1", "done,", "eval", "4.0", "-"]
+    assert lines[1].split("  ")[0] == "agent.learning_rate=1e-3"
+    # each entry says how many seeds its mean is of, and at which steps (audit: it did not)
+    assert (
+        "1/1 done, eval 2.0 (1 seed at 100)" in lines[1]
+        and "1/2 done, eval -20.0 (1 seed at 100)" in lines[1]
+    )
+    assert lines[2].split("  ")[0] == "agent.learning_rate=1e-4"
+    assert "1/1 done, eval 4.0 (1 seed at 100)" in lines[2] and lines[2].endswith("-")
     assert format_agents_by_games(statuses, {"x.lr1e-3.pong": ["agent.learning_rate=1e-3"]}) is None
+    # seeds at other steps: the range; a cell with an unreadable record is named, the grid stays
+    statuses[1] = RunStatus(
+        "x.lr1e-3.pong", 1, "running", 50, 100, 50, "1", "1", None, None, None, None, 0, -10.0, 50
+    )
+    lines = format_agents_by_games(statuses, {**cells, "x.lr1e-5.pong": []}).splitlines()
+    assert "1/2 done, eval -15.0 (2 seeds at 50-100)" in lines[1]
+    assert lines[-1] == "not in the grid (no readable variant.json): x.lr1e-5.pong"
 
 
 def test_a_checkpoint_of_another_game_is_evaluated_with_that_games_actions(tmp_path):
