@@ -41,7 +41,7 @@ KEY_FIELDS = [
     # of different science are never pooled under one name; null in rows written before it
     pa.field("spec_digest", pa.string(), nullable=False),
     # the run's env.game (ALE ROM name; "cartpole" for the CartPole task): human_normalized_mean
-    # uses its reference scores; null in files written before it (all of them Breakout's)
+    # uses its reference scores; null in files written before it (read as their experiment's game: _with_game)
     pa.field("game", pa.string(), nullable=False),
 ]
 EPISODES_SCHEMA = pa.schema(
@@ -206,28 +206,62 @@ def read(root: Path, table: str, protocol_id: str | None = None) -> pa.Table:
     """A whole table with ``experiment`` and ``seed`` columns from the partition folders; with
     ``protocol_id``, only the rows measured under that protocol (a results root holds every
     protocol a checkpoint was ever evaluated under: never average across them)."""
-    whole = _with_game(_read_all(root, table))
+    whole = _with_game(_read_all(root, table), root / table)
     if protocol_id is None or not whole.num_rows:
         return whole
     return whole.filter(pc.equal(whole["protocol_id"], protocol_id))
 
 
-def _with_game(t: pa.Table) -> pa.Table:
+def _with_game(t: pa.Table, folder: Path | None = None) -> pa.Table:
     """Rows from files written before the ``game`` column: their experiment's game where its
-    other rows name one (a CartPole run's later rows say ``cartpole``), else Breakout's, the
-    only Atari game before the column."""
+    other rows name one (a CartPole run's later rows say ``cartpole``), else the one its files'
+    stored science names (``cartpole`` for that task), else Breakout's, the only Atari game
+    before the column; a filled row's ``human_normalized_mean`` is its game's (a CartPole row
+    stored Breakout's scale: now none)."""
     i = t.schema.get_field_index("game")
     if i < 0 or not t["game"].null_count:
         return t
+    experiments, games = t["experiment"].to_pylist(), t["game"].to_pylist()
     named: dict[str, set[str]] = {}
-    for exp, game in zip(t["experiment"].to_pylist(), t["game"].to_pylist(), strict=True):
+    for exp, game in zip(experiments, games, strict=True):
         if game is not None:
             named.setdefault(exp, set()).add(game)
-    filled = [
-        game if game is not None else (next(iter(named[exp])) if len(named.get(exp, ())) == 1 else "breakout")
-        for exp, game in zip(t["experiment"].to_pylist(), t["game"].to_pylist(), strict=True)
-    ]
-    return t.set_column(i, t.schema.field(i), pa.array(filled, pa.string()))
+    of: dict[str, str] = {}
+    for exp in {e for e, g in zip(experiments, games, strict=True) if g is None}:
+        found = named.get(exp, set())
+        of[exp] = next(iter(found)) if len(found) == 1 else _stored_game(folder, exp) or "breakout"
+    filled = [game if game is not None else of[exp] for exp, game in zip(experiments, games, strict=True)]
+    t = t.set_column(i, t.schema.field(i), pa.array(filled, pa.string()))
+    j = t.schema.get_field_index("human_normalized_mean")
+    if j >= 0 and "reward_mean" in t.column_names:
+        values = [
+            human_normalized(mean, game) if was is None else hn
+            for was, game, mean, hn in zip(
+                games,
+                filled,
+                t["reward_mean"].to_pylist(),
+                t["human_normalized_mean"].to_pylist(),
+                strict=True,
+            )
+        ]
+        t = t.set_column(j, t.schema.field(j), pa.array(values, t.schema.field(j).type))
+    return t
+
+
+def _stored_game(folder: Path | None, experiment: str) -> str | None:
+    """The game the science stored in an experiment's files names (None: none stores it)."""
+    if folder is None:
+        return None
+    for path in sorted(folder.glob(f"experiment={experiment}/seed=*/*.parquet")):
+        try:
+            env = (science_of_file(path) or {}).get("env", {})
+        except (OSError, ValueError, pa.ArrowException):
+            continue
+        if env.get("observation") == "cartpole":
+            return "cartpole"
+        if isinstance(env.get("game"), str):
+            return env["game"]
+    return None
 
 
 def _read_all(root: Path, table: str) -> pa.Table:

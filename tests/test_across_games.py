@@ -256,3 +256,27 @@ def test_compare_across_games_defaults_to_steps_and_refuses_pairs_of_two_games(r
     assert "warning: BY=lives across 2 games (breakout, pong)" in capsys.readouterr().err
     assert main([*base, "--exps", "a.breakout b.breakout"]) == 0  # one game: the paper's lives, as before
     assert list((results / "plots").glob("profile-a.breakout-vs-b.breakout-at-*-lives.png"))
+
+
+def test_old_rows_of_cartpole_take_its_game_from_the_stored_science_and_lose_breakouts_scale(tmp_path):
+    """Audit: a CartPole experiment with only rows from before the game column read as
+    Breakout, with the Breakout-normalised score its rows stored (17.30 for 500 points)."""
+    import json
+
+    folder = tmp_path / "summary" / "experiment=cp" / "seed=0"
+    folder.mkdir(parents=True)
+    science = {"env": {"observation": "cartpole"}}
+    marked = pa.table({"x": [1]}).replace_schema_metadata({"science": json.dumps(science)})
+    pq.write_table(marked, folder / "ckpt-0000000100-p.parquet")
+    t = pa.table(
+        {
+            "experiment": ["cp", "old"],
+            "game": pa.array([None, None], pa.string()),
+            "reward_mean": [500.0, 30.5],
+            "human_normalized_mean": [scores.human_normalized(500.0), 1.0],
+        }
+    )
+    filled = tables._with_game(t, tmp_path / "summary")
+    assert filled["game"].to_pylist() == ["cartpole", "breakout"]
+    cartpole, breakout = filled["human_normalized_mean"].to_pylist()
+    assert np.isnan(cartpole) and breakout == pytest.approx(1.0)
