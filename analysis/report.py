@@ -128,6 +128,10 @@ def write_report(
         raise LookupError(
             f"not in {results_root}/summary: {', '.join(missing)}; evaluated there: {', '.join(known)}"
         )
+    played = {g for e, g in zip(summary["experiment"].to_pylist(), summary["game"].to_pylist(), strict=True)
+              if e in experiments}  # fmt: skip
+    if title == DEFAULT_TITLE and len(played) > 1:  # Breakout's title only for Breakout's page
+        title = f"DQN on Atari, {len(played)} games: results"
     compare = _compare_tables(results_root / "compare")
     games = _games_section(results_root, compare, experiments)
     if games is not None:  # its tables are shown there, not as an experiment's or across experiments

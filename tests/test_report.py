@@ -396,6 +396,7 @@ def test_report_across_games_in_chromium(browser, games_results):
     problems, cells, media = check_page(browser, page)
     assert problems == []  # every image loads (naturalWidth > 0) and every video plays
     assert media["groups"] == ["Experiments", "Across games", "Across experiments"]
+    assert media["title"] == "DQN on Atari, 2 games: results"  # not Breakout's own title
     assert_numbers_are_the_parquets(cells, results)  # games, aggregate too: every row and column
 
     browser_page = browser.new_page()
