@@ -264,7 +264,7 @@ def _pairs(text: str, experiments: list[str] | None) -> list[tuple[str, str]] | 
 
 def cmd_compare(args: argparse.Namespace) -> int:
     from analysis import plots, tables
-    from analysis.compare import BUDGETS, compare
+    from analysis.compare import BUDGETS, PairsAcrossGames, compare
 
     experiments = args.exps.split()
     if not experiments:
@@ -283,7 +283,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
     except LookupError as e:
         asked = f"EPISODES={protocol.episodes} MAX_EPISODE_STEPS={protocol.max_episode_steps}"
         raise UsageError(f"{e} (under {asked}{_protocols_there(Path(args.results), experiments)})") from None
-    except ValueError as e:  # PAIRS of two games
+    except PairsAcrossGames as e:
         raise UsageError(str(e)) from None
     summary = tables.read(Path(args.results), "summary", protocol.protocol_id)
     plots.comparison_curves(summary, experiments, args.by, Path(args.results) / "plots")
@@ -454,7 +454,7 @@ def _refresh_compare(results: Path, args: argparse.Namespace) -> None:
     (tables left by an earlier `make compare` of other experiments would be stale here); a
     refusal (mixed science) is a warning and the page says what it has."""
     from analysis import tables
-    from analysis.compare import BUDGETS, compare
+    from analysis.compare import BUDGETS, PairsAcrossGames, compare
 
     protocol = _protocol(args)
     summary = tables.read(results, "summary", protocol.protocol_id)
@@ -469,7 +469,7 @@ def _refresh_compare(results: Path, args: argparse.Namespace) -> None:
     try:
         for by in BUDGETS:
             compare(results, experiments, by, protocol.protocol_id, stat=_stat(args), pairs=pairs)
-    except (LookupError, ValueError) as e:
+    except (LookupError, PairsAcrossGames) as e:
         print(f"warning: the compare tables were not rebuilt: {e}", file=sys.stderr)
 
 

@@ -274,8 +274,10 @@ def profile_scores(scored: Scored, agents: Agents, budget: int | None = None) ->
     """The largest budget every multi-game agent has on every one of its games (at most
     ``budget``) and ``{agent: [scores of each game]}`` there, for the performance profile."""
     per = _per_game_scores(scored, agents)
-    names = agents.multi_game()
     unscored = set(unscored_games(agents))  # never in the scores: no reference to normalise by
+    names = [
+        a for a in agents.multi_game() if set(agents.members[a]) - unscored
+    ]  # a profile of none: no line
     complete = [
         b
         for b, by_agent in per.items()

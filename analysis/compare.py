@@ -442,6 +442,22 @@ def markdown_literature(table: pa.Table) -> str:
     return "\n".join(lines)
 
 
+class PairsAcrossGames(ValueError):
+    """PAIRS names two experiments of two games."""
+
+
+def refuse_pairs_across_games(game_of: dict[str, str], pairs: list[tuple[str, str]] | None) -> None:
+    """PairsAcrossGames at the first pair of two games (``game_of``: each experiment's game)."""
+    across = [(x, y) for x, y in pairs or [] if x in game_of and y in game_of and game_of[x] != game_of[y]]
+    if across:
+        x, y = across[0]
+        raise PairsAcrossGames(
+            f"PAIRS {x}:{y}: {x} is {game_of[x]} and {y} is {game_of[y]}, whose raw points do not compare; "
+            "pair experiments of one game (across games, compare/agents-improvement compares the agents on "
+            "human-normalised scores)"
+        )
+
+
 def write_all(out_dir: Path, name: str, table: pa.Table, markdown: str) -> None:
     out_dir.mkdir(parents=True, exist_ok=True)
     for suffix, write in (
@@ -484,14 +500,7 @@ def compare(
         game_of = ag.game_of_experiments(summary, experiments)
     except ValueError as e:
         raise LookupError(str(e)) from None
-    across = [(x, y) for x, y in pairs or [] if x in game_of and y in game_of and game_of[x] != game_of[y]]
-    if across:
-        x, y = across[0]
-        raise ValueError(
-            f"PAIRS {x}:{y}: {x} is {game_of[x]} and {y} is {game_of[y]}, whose raw points do not compare; "
-            "pair experiments of one game (across games, compare/agents-improvement compares the agents on "
-            "human-normalised scores)"
-        )
+    refuse_pairs_across_games(game_of, pairs)
     one_game = len(set(game_of.values())) <= 1
     matched = matched_budgets(summary, experiments, by)
     at = common_budget(matched, experiments, profile_at)
@@ -557,7 +566,8 @@ def across_games_tables(
 ) -> str:
     """Where an agent ran on several games: ``games.*``, ``aggregate.*`` and
     ``agents-improvement.*`` under ``out``, the profile over games in ``plots_dir``, and their
-    markdown; nothing (and "") for single-game experiments, whose tables stay as they were."""
+    markdown; for single-game experiments "" and none of them (an earlier compare's are removed:
+    the tables of a compare are of exactly its experiments)."""
     from analysis import plots  # matplotlib: imported where a plot is drawn
 
     agents = ag.group_agents(summary, experiments, stored_science(out.parent, experiments))

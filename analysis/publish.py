@@ -33,7 +33,7 @@ import pyarrow.parquet as pq
 
 from analysis import plots, science, tables
 from analysis.analyze import UnreadableSpec, evaluable, runs_of, spec_of
-from analysis.compare import BUDGETS, compare
+from analysis.compare import BUDGETS, PairsAcrossGames, compare, refuse_pairs_across_games
 from analysis.protocol import Protocol, row_game
 from analysis.publication import (
     EXPORTED_UNRECORDED,
@@ -258,6 +258,13 @@ def publish(
     if exported == runs_root or runs_root in exported.parents or exported in runs_root.parents:
         raise LookupError(f"PUBLISHED={out_root} would put its runs/ in or over RUNS={runs_root}")
     refuse_foreign_target(out_root, runs_root, results.resolve())
+    if pairs:  # before anything is copied: compare would refuse them in the build
+        summary = tables.read(results, "summary", protocol.protocol_id)
+        rows = zip(summary["experiment"].to_pylist(), summary["game"].to_pylist(), strict=True)
+        try:
+            refuse_pairs_across_games(dict(rows), pairs)
+        except PairsAcrossGames as e:
+            raise LookupError(f"{e}; nothing was touched") from None
     out_root.parent.mkdir(parents=True, exist_ok=True)
     # one publish beside another at a time (the folder holding PUBLISHED, locked, writes nothing):
     # two would build aside and swap over each other

@@ -105,6 +105,16 @@ class _Media:
     best: str | None = None  # the best of ``videos`` (the highest reward, then the newest step)
 
 
+def page_title(games: set[str]) -> str:
+    """The page's default title, naming what it holds: Breakout's (the study's) for Breakout, or
+    none, the game for one other game, the number of games for several."""
+    atari = sorted(games - {"cartpole"})
+    what = "Atari " + atari[0] if len(atari) == 1 else f"Atari, {len(atari)} games" if atari else ""
+    if "cartpole" in games:
+        what = f"{what} and CartPole" if what else "CartPole"
+    return f"DQN on {what}: results" if what and what != "Atari breakout" else DEFAULT_TITLE
+
+
 def write_report(
     results_root: Path,
     runs_root: Path | None,
@@ -130,12 +140,15 @@ def write_report(
         )
     played = {g for e, g in zip(summary["experiment"].to_pylist(), summary["game"].to_pylist(), strict=True)
               if e in experiments}  # fmt: skip
-    if title == DEFAULT_TITLE and len(played) > 1:  # Breakout's title only for Breakout's page
-        title = f"DQN on Atari, {len(played)} games: results"
+    if title == DEFAULT_TITLE:
+        title = page_title(played)
     compare = _compare_tables(results_root / "compare")
     games = _games_section(results_root, compare, experiments)
-    if games is not None:  # its tables are shown there, not as an experiment's or across experiments
-        compare = {name: t for name, t in compare.items() if name not in GAMES_TABLES}
+    # shown in the section across games, or not of this page's experiments: never elsewhere
+    compare = {name: t for name, t in compare.items() if name not in GAMES_TABLES}
+    games_plots = set(games.plots) if games is not None else set()
+    if games is None and (results_root / "plots").is_dir():
+        games_plots = {f"plots/{p.name}" for p in (results_root / "plots").glob("profile-games-*.png")}
     groups = _groups(runs_root, experiments)
     body = [
         f"<h1>{_e(title)}</h1>",
@@ -148,9 +161,7 @@ def write_report(
         body.append(_group_section(group, members, compare, shown, summary, results_root, runs_root))
     if games is not None:
         body.append(games.html)
-    body.append(
-        _across_section(results_root, compare, shown, experiments, set() if games is None else games.plots)
-    )
+    body.append(_across_section(results_root, compare, shown, experiments, games_plots))
     page = (
         '<!DOCTYPE html>\n<html lang="en">\n<head>\n<meta charset="utf-8">\n'
         '<meta name="viewport" content="width=device-width, initial-scale=1">\n'

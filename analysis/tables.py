@@ -254,13 +254,15 @@ def _stored_game(folder: Path | None, experiment: str) -> str | None:
         return None
     for path in sorted(folder.glob(f"experiment={experiment}/seed=*/*.parquet")):
         try:
-            env = (science_of_file(path) or {}).get("env", {})
+            stored = science_of_file(path)
         except (OSError, ValueError, pa.ArrowException):
             continue
+        if stored is None:  # written before science was stored: another file may have it
+            continue
+        env = stored.get("env", {})
         if env.get("observation") == "cartpole":
             return "cartpole"
-        if isinstance(env.get("game"), str):
-            return env["game"]
+        return env["game"] if isinstance(env.get("game"), str) else None  # one file's science is the run's
     return None
 
 

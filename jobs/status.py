@@ -543,11 +543,11 @@ def format_agents_by_games(statuses: list[RunStatus], cells: dict[str, list[str]
             seeds = f"{len(means)} seed{'' if len(means) == 1 else 's'}"
             score = f", eval {sum(means) / len(means):.1f} ({seeds} at {at})"
         grid.setdefault(agent, {})[game] = f"{done}/{len(mine)} done{score}"
-    if len(games) < 2:
+    if not games or (len(games) < 2 and not unread):  # a sweep over one game: no grid to show
         return None
     rows = [["agent", *games]] + [[agent, *(by.get(g, "-") for g in games)] for agent, by in grid.items()]
     widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
     lines = ["  ".join(c.ljust(w) for c, w in zip(r, widths, strict=True)).rstrip() for r in rows]
     if unread:
-        lines.append(f"not in the grid (no readable variant.json): {', '.join(unread)}")
+        lines.append(f"not in the grid (no run folder with a readable variant.json yet): {', '.join(unread)}")
     return "\n".join(lines)

@@ -237,22 +237,21 @@ def plain_variant_name(experiment: str, cell: list[tuple[str, Any]]) -> str:
     return name if _fits(name) else f"{experiment[: NAME_MAX_CHARS - 11]}.{_digest(cell)}"
 
 
-def variant_name(experiment: str, cell: list[tuple[str, Any]]) -> str:
+def variant_name(experiment: str, cell: list[tuple[str, Any]], longest_game: int = 0) -> str:
     """:func:`plain_variant_name`, except that a cell of a sweep over games always ends in its
     game, ``<agent>.<game>``: the analysis across games finds the agent by that ending, so the
-    agent part is the same for every game, readable where it leaves room for the longest ROM
-    name, else ``<experiment>.<digest of the other keys>`` (a digest of the whole cell, as
-    before, split one agent into one agent per game, and nothing said why)."""
+    agent part is the same for every game of the sweep (``longest_game``: the length of its
+    longest game's name), readable where that leaves room for the longest, else
+    ``<experiment>.<digest of the experiment and the other keys>`` (a digest of the whole cell,
+    as before, split one agent into one agent per game, and nothing said why)."""
     game = dict(cell).get("env.game")
     if not (isinstance(game, str) and re.fullmatch(PLAIN_WORD, game)):
         return plain_variant_name(experiment, cell)
-    from dqn_core.games import known_games
-
-    room = max(len(g) for g in (*known_games(), game)) + 1
+    room = max(longest_game, len(game)) + 1
     rest = [(k, v) for k, v in cell if k != "env.game"]
     agent = ".".join([experiment, *(_label(k, v) for k, v in rest)])
     if not _fits(agent) or len(agent) + room > NAME_MAX_CHARS:
-        agent = f"{experiment[: NAME_MAX_CHARS - 11 - room]}.{_digest(rest)}"
+        agent = f"{experiment[: NAME_MAX_CHARS - 11 - room]}.{_digest([('experiment', experiment), *rest])}"
     return f"{agent}.{game}"
 
 
@@ -333,16 +332,19 @@ def expand(experiment: str, text: str, overrides: list[str], runs_root: Path | N
         raise SpecError(f"SWEEP: {count} cells, more than {MAX_CELLS}")
     keys = [k for k, _ in grid]
     load_experiment(experiment, None, overrides)  # the experiment itself first: its own message
-    cells, names = [], {}
+    cells, names, built = [], {}, []
     for combo in itertools.product(*(values for _, values in grid)):
         items = [f"{k}={v}" for k, v in zip(keys, combo, strict=True)]
         try:
             spec = load_experiment(experiment, None, [*overrides, *items])
         except SpecError as e:
             raise SpecError(f"SWEEP cell {_cell_text(keys, combo)}: {e}") from None
-        read = [_at(spec, k) for k in keys]
+        built.append((combo, items, [_at(spec, k) for k in keys]))
+    games = [r[keys.index("env.game")] for _, _, r in built] if "env.game" in keys else []
+    longest = max((len(g) for g in games if isinstance(g, str)), default=0)
+    for combo, items, read in built:
         named = list(zip(keys, read, strict=True))
-        name, before = variant_name(experiment, named), plain_variant_name(experiment, named)
+        name, before = variant_name(experiment, named, longest), plain_variant_name(experiment, named)
         if name != before and runs_root is not None and find_runs(runs_root, before):
             name = before  # a cell submitted under its earlier name keeps its runs
         if name in names:

@@ -280,3 +280,43 @@ def test_old_rows_of_cartpole_take_its_game_from_the_stored_science_and_lose_bre
     assert filled["game"].to_pylist() == ["cartpole", "breakout"]
     cartpole, breakout = filled["human_normalized_mean"].to_pylist()
     assert np.isnan(cartpole) and breakout == pytest.approx(1.0)
+
+
+def test_a_page_without_a_multi_game_agent_shows_no_tables_across_games(results):
+    """Audit: with no section across games on the page, the games, aggregate and
+    agents-improvement tables and the profile over games of the last compare showed among the
+    page's own tables and plots."""
+    from analysis import report
+
+    compare(results, list(REWARDS), "steps", PROTOCOL_ID)  # a compare of every experiment
+    page = report.write_report(results, None, ["a.breakout", "b.breakout"]).read_text()
+    assert all(f'data-table="{t}"' not in page for t in ("games", "aggregate", "agents-improvement"))
+    assert "profile-games-" not in page and "Across games" not in page
+    assert "<title>DQN on Atari Breakout: results</title>" in page
+
+
+def test_the_default_title_names_the_games_of_the_page():
+    from analysis.report import DEFAULT_TITLE, page_title
+
+    assert page_title({"breakout"}) == page_title(set()) == DEFAULT_TITLE == "DQN on Atari Breakout: results"
+    assert page_title({"pong"}) == "DQN on Atari pong: results"
+    assert page_title({"breakout", "pong", "freeway"}) == "DQN on Atari, 3 games: results"
+    assert page_title({"cartpole"}) == "DQN on CartPole: results"
+
+
+def test_an_agent_of_unscored_games_only_draws_no_line_and_breaks_nothing(results):
+    """Review: an agent whose every game lacks reference scores made the profile over games
+    raise KeyError, after the last compare's tables were removed."""
+    for game in ("pooyan", "carnival"):
+        row = {**_row("a.pong", 0, 1000, 500.0), "checkpoint_sha256": f"c{game}", "game": game}
+        row["human_normalized_mean"] = float("nan")
+        table = pa.Table.from_pylist([row], schema=tables.SUMMARY_SCHEMA)
+        assert tables.write_once(
+            table, tables.partition_dir(results, "summary", f"c.{game}", 0) / "x.parquet"
+        )
+    md = compare(results, ["a.breakout", "a.pong", "c.pooyan", "c.carnival"], "steps", PROTOCOL_ID)
+    assert "Left out (no random and human reference scores): carnival, pooyan" in md
+    assert [p.name for p in (results / "plots").glob("profile-games-*.png")] == [
+        "profile-games-a-steps-1000.png"
+    ]
+    assert {r["agent"] for r in pq.read_table(results / "compare" / "aggregate.parquet").to_pylist()} == {"a"}

@@ -130,7 +130,12 @@ def test_a_sweep_over_games_shows_as_agents_by_games():
     )
     lines = format_agents_by_games(statuses, {**cells, "x.lr1e-5.pong": []}).splitlines()
     assert "1/2 done, eval -15.0 (2 seeds at 50-100)" in lines[1]
-    assert lines[-1] == "not in the grid (no readable variant.json): x.lr1e-5.pong"
+    assert lines[-1] == "not in the grid (no run folder with a readable variant.json yet): x.lr1e-5.pong"
+    # a sweep over two games with one cell unreadable keeps its grid, and names the cell
+    two = format_agents_by_games(
+        statuses, {"x.lr1e-3.breakout": cells["x.lr1e-3.breakout"], "x.lr1e-3.pong": []}
+    )
+    assert two.splitlines()[0].split() == ["agent", "breakout"] and two.endswith(": x.lr1e-3.pong")
 
 
 def test_a_checkpoint_of_another_game_is_evaluated_with_that_games_actions(tmp_path):

@@ -512,3 +512,17 @@ def test_every_file_the_readme_links_exists():
     assert missing == [], f"the manual links to files that are not there: {missing}"
     unlinked = [p.name for p in pages[1:] if p.resolve() not in linked]
     assert unlinked == [], f"docs pages the README does not link: {unlinked}"
+
+
+def test_a_publish_with_pairs_of_two_games_is_refused_before_anything_is_written(games_results, tmp_path):
+    """Review: PAIRS of two games passed publish's checks and raised in the build's compare,
+    a traceback after every run had been copied."""
+    from analysis.publish import publish
+
+    breakout, pong = AGENT_GAMES["breakout"], AGENT_GAMES["pong"]
+    out = tmp_path / "pub" / "published"
+    with pytest.raises(
+        LookupError, match=rf"PAIRS {breakout}:{pong}: {breakout} is breakout and {pong} is pong"
+    ):
+        publish(tmp_path / "runs", games_results, [breakout, pong], out, PROTOCOL, pairs=[(breakout, pong)])
+    assert not out.exists() and not (tmp_path / "pub").exists()

@@ -390,6 +390,13 @@ def test_a_game_sweep_with_a_long_name_keeps_each_cells_game_and_one_agent(tmp_p
     # another value of the other keys is another agent
     other = sw.expand("smoke-ram", grid.replace("[64,64]", "[32,32]"), [])
     assert {c.name.rpartition(".")[0] for c in other.cells}.isdisjoint({n.rpartition(".")[0] for n in names})
+    # room is left for the sweep's own longest game: a readable agent part stays readable
+    # (audit: sized for every ROM, it became a digest and split from the cells already trained)
+    fits = "env.max_episode_steps=27000 replay.capacity=50000 agent.learning_rate=1e-3 env.game=breakout,pong"
+    assert [c.name for c in sw.expand("smoke-ram", fits, []).cells] == [
+        "smoke-ram.lr1e-3.env-max-episode-steps27000.buf50000.breakout",
+        "smoke-ram.lr1e-3.env-max-episode-steps27000.buf50000.pong",
+    ]
     # short names read as before
     assert [c.name for c in sw.expand("smoke-ram", "env.game=breakout,pong", []).cells] == [
         "smoke-ram.breakout",
