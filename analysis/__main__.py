@@ -3,8 +3,8 @@ videos, publish, report).
 
 The only place of the analysis stage that reads argv. Exit status: 0 done; 1 some run could
 not be analysed (named; the others were), the SLURM analysis job failed, or an OS error (one
-line); 2 a user's mistake (one message, nothing written). Any other exception is a bug and
-keeps its traceback (status 1).
+line); 2 a user's mistake (one message, nothing written); 130 Ctrl-C (one line: what was
+evaluated, what still waits). Any other exception is a bug and keeps its traceback (status 1).
 """
 
 from __future__ import annotations
@@ -16,6 +16,7 @@ from pathlib import Path
 
 EXIT_FAILED = 1  # some run could not be analysed, an analysis job failed, or an OS error
 EXIT_USAGE = 2
+EXIT_INTERRUPTED = 130  # Ctrl-C, as a shell reports SIGINT
 # Upper bounds of the protocol: beyond them an evaluation only allocates until the machine
 # runs out of memory (every episode's actions are kept, up to the step cap each)
 MAX_EPISODES = 100_000
@@ -512,7 +513,14 @@ def _for_sweep(args: argparse.Namespace) -> int:
         args.exps = " ".join(cells)
         status = args.fn(args)
     elif cells:
-        status = max(args.fn(argparse.Namespace(**{**vars(args), "exp": cell})) for cell in cells)
+        statuses = []
+        for i, cell in enumerate(cells):
+            try:
+                statuses.append(args.fn(argparse.Namespace(**{**vars(args), "exp": cell})))
+            except KeyboardInterrupt as e:  # say which cells this command never reached
+                rest = f"; cells not reached: {', '.join(cells[i + 1 :])}" if cells[i + 1 :] else ""
+                raise KeyboardInterrupt(f"{e.args[0] if e.args else f'interrupted: {cell}'}{rest}") from None
+        status = max(statuses)
     for problem in found.problems:
         print(f"error: sweep {found.name}: {problem}", file=sys.stderr)
     return max(status, EXIT_FAILED if found.problems else 0)
@@ -586,6 +594,9 @@ def main(argv: list[str] | None = None) -> int:
     except OSError as e:  # the machine's, not the code's: a full disk, a permission, a lost mount
         print(f"error: {type(e).__name__}: {' '.join(str(e).split())[:400]}", file=sys.stderr)
         return EXIT_FAILED
+    except KeyboardInterrupt as e:  # Ctrl-C: what was done and what waits, not a traceback
+        print(e.args[0] if e.args else "interrupted (Ctrl-C)", file=sys.stderr)
+        return EXIT_INTERRUPTED
     # any other exception is a bug: its traceback goes to stderr (the job's log), status 1
 
 

@@ -40,6 +40,16 @@ class AnalyzeReport:
     unevaluable: dict[Path, str] = field(default_factory=dict)
 
 
+class AnalysisInterrupted(KeyboardInterrupt):
+    """A Ctrl-C during ``analyze``: its one line says what was evaluated and what still waits
+    (what was written is whole: ``tables.write_once`` keeps no half of a table)."""
+
+    def __init__(self, line: str, report: AnalyzeReport) -> None:
+        super().__init__(line)
+        self.line = line
+        self.report = report
+
+
 class UnreadableSpec(Exception):
     """A run folder's spec.json is empty, torn or no longer a valid spec."""
 
@@ -143,65 +153,103 @@ def analyze(
     if not runs:
         raise FileNotFoundError(f"no runs of {experiment!r} under {runs_root}")
     bar_on = sys.stderr.isatty() if progress_bar is None else progress_bar
-    for run in runs:
+    waiting: list[int] = []  # the steps of the run under way not evaluated yet
+    for i, run in enumerate(runs):
         try:
-            spec = spec_of(run)
-        except UnreadableSpec as e:  # the other runs are analysed; the caller names this one
-            log.error("not analysed: %s", e)
-            report.bad_runs.append(str(e))
-            continue
-        todo = []
-        for d in sorted(ck.committed_dirs(run.checkpoints), key=lambda p: p.name):
-            c, why = evaluable(spec, d)
-            if c is None:
-                log.warning("skipping %s: %s", d, why)
-                report.skipped_bad += 1
-                report.unevaluable[d] = why
-                continue
-            summary_path = tables.partition_dir(
-                results_root, "summary", spec.name, spec.seed
-            ) / tables.file_name(c.step, protocol.protocol_id)
-            episodes_path = tables.partition_dir(
-                results_root, "episodes", spec.name, spec.seed
-            ) / tables.file_name(c.step, protocol.protocol_id)
-            sha = c.manifest["files"]["model.pt"]["sha256"]
-            for path in (summary_path, episodes_path):
-                _set_aside_if_stale(path, sha)
-            if summary_path.exists():
-                report.skipped_done += 1
-                continue
-            todo.append((c, summary_path, episodes_path))
-        for n, (c, summary_path, episodes_path) in enumerate(todo, start=1):
-            keys = checkpoint_keys(spec, c, protocol)
-            if not episodes_path.exists():
-                with slot(usable) if slot is not None else contextlib.nullcontext(None) as held:
-                    net, _ = load_network(spec, ck.load_torch(c, "model", device), device)
-                    episodes = _evaluate_with_progress(
-                        spec,
-                        net,
-                        protocol,
-                        device,
-                        bar_on,
-                        f"{spec.name} seed {spec.seed} step {c.step} ({n}/{len(todo)})",
-                        held or workers,
-                    )
-                tables.write_once(episodes_table(keys, episodes, protocol, spec.science()), episodes_path)
-            ep_table = pq.read_table(episodes_path)
-            tables.write_once(summary_table(keys, ep_table, protocol, spec.science()), summary_path)
-            rewards = ep_table["reward"].to_numpy()
-            log.info(
-                "%s seed %d step %d: mean %.1f min %.1f max %.1f over %d episodes",
-                spec.name,
-                spec.seed,
-                c.step,
-                rewards.mean(),
-                rewards.min(),
-                rewards.max(),
-                rewards.size,
-            )
-            report.evaluated += 1
-            report.episodes += int(rewards.size)
+            _analyze_run(run, results_root, protocol, report, device, workers, usable, bar_on, slot, waiting)
+        except KeyboardInterrupt:
+            line = _interrupted_line(experiment, report, run, waiting, runs[i + 1 :])
+            raise AnalysisInterrupted(line, report) from None
     return report
+
+
+def _interrupted_line(
+    experiment: str, report: AnalyzeReport, run: RunFolder, waiting: list[int], not_reached: list[RunFolder]
+) -> str:
+    left = [f"seed {run.seed} at steps {', '.join(f'{s:,}' for s in waiting)}"] if waiting else []
+    if not_reached:
+        left.append(f"seeds {', '.join(str(r.seed) for r in not_reached)} not looked at")
+    return (
+        f"interrupted: {experiment}: {report.evaluated} checkpoint{'' if report.evaluated == 1 else 's'} "
+        "evaluated and written "
+        f"({report.episodes} episodes); still waiting: {'; '.join(left) or 'nothing'} "
+        "(make analyze again evaluates them; no half-written table is kept)"
+    )
+
+
+def _analyze_run(
+    run: RunFolder,
+    results_root: Path,
+    protocol: Protocol,
+    report: AnalyzeReport,
+    device: torch.device,
+    workers: int,
+    usable: int,
+    bar_on: bool,
+    slot: Callable[[int], contextlib.AbstractContextManager[int | None]] | None,
+    waiting: list[int],
+) -> None:
+    """One run's checkpoints into ``report``; ``waiting`` holds the steps not evaluated yet."""
+    waiting.clear()
+    try:
+        spec = spec_of(run)
+    except UnreadableSpec as e:  # the other runs are analysed; the caller names this one
+        log.error("not analysed: %s", e)
+        report.bad_runs.append(str(e))
+        return
+    todo = []
+    for d in sorted(ck.committed_dirs(run.checkpoints), key=lambda p: p.name):
+        c, why = evaluable(spec, d)
+        if c is None:
+            log.warning("skipping %s: %s", d, why)
+            report.skipped_bad += 1
+            report.unevaluable[d] = why
+            continue
+        summary_path = tables.partition_dir(results_root, "summary", spec.name, spec.seed) / tables.file_name(
+            c.step, protocol.protocol_id
+        )
+        episodes_path = tables.partition_dir(
+            results_root, "episodes", spec.name, spec.seed
+        ) / tables.file_name(c.step, protocol.protocol_id)
+        sha = c.manifest["files"]["model.pt"]["sha256"]
+        for path in (summary_path, episodes_path):
+            _set_aside_if_stale(path, sha)
+        if summary_path.exists():
+            report.skipped_done += 1
+            continue
+        todo.append((c, summary_path, episodes_path))
+    waiting.extend(c.step for c, _, _ in todo)
+    for n, (c, summary_path, episodes_path) in enumerate(todo, start=1):
+        keys = checkpoint_keys(spec, c, protocol)
+        if not episodes_path.exists():
+            with slot(usable) if slot is not None else contextlib.nullcontext(None) as held:
+                net, _ = load_network(spec, ck.load_torch(c, "model", device), device)
+                episodes = _evaluate_with_progress(
+                    spec,
+                    net,
+                    protocol,
+                    device,
+                    bar_on,
+                    f"{spec.name} seed {spec.seed} step {c.step} ({n}/{len(todo)})",
+                    held or workers,
+                )
+            tables.write_once(episodes_table(keys, episodes, protocol, spec.science()), episodes_path)
+        ep_table = pq.read_table(episodes_path)
+        tables.write_once(summary_table(keys, ep_table, protocol, spec.science()), summary_path)
+        rewards = ep_table["reward"].to_numpy()
+        log.info(
+            "%s seed %d step %d: mean %.1f min %.1f max %.1f over %d episodes",
+            spec.name,
+            spec.seed,
+            c.step,
+            rewards.mean(),
+            rewards.min(),
+            rewards.max(),
+            rewards.size,
+        )
+        report.evaluated += 1
+        report.episodes += int(rewards.size)
+        waiting.remove(c.step)
 
 
 def _set_aside_if_stale(path: Path, checkpoint_sha256: str) -> None:

@@ -127,6 +127,9 @@ def _worker_init(progress: Any, parent_pid: int) -> None:
     global _progress
     _progress = progress
     _end_with_parent(parent_pid)
+    # a Ctrl-C at the terminal reaches the whole process group: the parent alone answers it
+    # (and ends its workers), so no worker prints a traceback of its own
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     torch.set_num_threads(1)  # one core per worker; the workers fill the machine together
 
 
@@ -179,9 +182,9 @@ def _evaluate_in_workers(
     shares = [ids[w::workers] for w in range(workers)]
     per_worker = max(1, games // workers)
     done: list[Episode] = []
-    with ProcessPoolExecutor(
-        workers, mp_context=ctx, initializer=_worker_init, initargs=(progress, os.getpid())
-    ) as pool:
+    init = (progress, os.getpid())
+    pool = ProcessPoolExecutor(workers, mp_context=ctx, initializer=_worker_init, initargs=init)
+    try:
         futures = [pool.submit(_worker_evaluate, spec, model_state, protocol, s, per_worker) for s in shares]
         while len(done) < len(ids):
             try:
@@ -194,7 +197,20 @@ def _evaluate_in_workers(
                 on_episode(ep)
         for f in futures:
             f.result()
+    except BaseException:  # a Ctrl-C, a failed worker: the others' episodes would be thrown away
+        _end_workers(pool)
+        raise
+    pool.shutdown()
     return sorted(done, key=lambda e: e.episode)
+
+
+def _end_workers(pool: ProcessPoolExecutor) -> None:
+    """End the workers now: ``shutdown`` alone waits until each has played its whole share,
+    which after a Ctrl-C is most of an evaluation. The executor has no public way to end its
+    processes before Python 3.14 (``terminate_workers``), hence its ``_processes``."""
+    for process in list((getattr(pool, "_processes", None) or {}).values()):
+        process.terminate()
+    pool.shutdown(wait=True, cancel_futures=True)
 
 
 def _raise_if_failed(futures: list[Any]) -> None:

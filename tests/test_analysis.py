@@ -766,3 +766,64 @@ def test_each_checkpoint_is_evaluated_inside_its_slot_asking_for_the_cores_it_ca
 
     report = analyze(runs, tmp_path, "smoke-ram", None, PROTOCOL, slot=slot)
     assert report.evaluated == 3 and asked == [len(os.sched_getaffinity(0))] * 3  # CPU: a worker per core
+
+
+@pytest.mark.unit
+def test_ctrl_c_during_analyze_is_one_line_naming_what_was_evaluated_and_what_waits(
+    tmp_path, capsys, monkeypatch
+):
+    import analysis.analyze as analyze_module
+    from analysis.__main__ import main
+    from tests.helpers import untrained_run
+
+    spec = small_spec("smoke-ram", seed=0)
+    for seed in (0, 1):
+        untrained_run(tmp_path / "runs", small_spec("smoke-ram", seed=seed), (1000, 2000, 3000))
+    real = analyze_module._evaluate_with_progress
+    calls = []
+
+    def ctrl_c_on_the_second(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(analyze_module, "_evaluate_with_progress", ctrl_c_on_the_second)
+    argv = ["evaluate", "--exp", spec.name, "--runs", str(tmp_path / "runs")]
+    argv += ["--results", str(tmp_path / "res"), "--episodes", "2", "--max-episode-steps", "200"]
+    assert main(argv) == 130
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and "KeyboardInterrupt" not in err
+    assert "interrupted: smoke-ram: 1 checkpoint evaluated and written (2 episodes)" in err
+    assert "still waiting: seed 0 at steps 2,000, 3,000; seeds 1 not looked at" in err
+    done = tables.read(tmp_path / "res", "summary")
+    assert (done["seed"].to_pylist(), done["checkpoint_step"].to_pylist()) == ([0], [1000])
+    assert not list((tmp_path / "res").rglob(".tmp-*"))  # nothing half-written
+    monkeypatch.undo()
+    assert main(argv) == 0  # the next analyze evaluates exactly what waited
+    assert tables.read(tmp_path / "res", "summary").num_rows == 6
+
+
+@pytest.mark.unit
+def test_an_interrupted_evaluation_ends_its_workers_at_once(tmp_path):
+    import multiprocessing as mp
+    import signal
+
+    from tests.helpers import untrained_run
+
+    spec = small_spec("smoke-ram")
+    run = untrained_run(tmp_path / "runs", spec, (1000,))
+    weights = ck.load_torch(ck.verify(run.checkpoint_dir(1000)), "model")
+    net, _ = load_network(spec, weights, torch.device("cpu"))
+    workers: list = []
+
+    def ctrl_c(episode):  # each worker has hundreds of capped games left to play
+        workers.extend(mp.active_children())
+        raise KeyboardInterrupt
+
+    long = Protocol(episodes=400, max_episode_steps=27_000, parallel_games=2)
+    with pytest.raises(KeyboardInterrupt):
+        evaluate(spec, net, long, torch.device("cpu"), on_episode=ctrl_c, workers=2)
+    assert len(workers) == 2
+    # ended by the parent (SIGTERM), not left to play out their shares (exit 0)
+    assert [w.exitcode for w in workers] == [-signal.SIGTERM] * 2
