@@ -323,9 +323,17 @@ def _table(
     return "\n".join(lines)
 
 
-def _budget_order(name: str) -> tuple[int, str]:
-    order = ["by-lives", "by-steps", "by-hours"]
+def _budget_order(name: str, several_games: bool = False) -> tuple[int, str]:
+    """Budget kinds in make compare's order of default: training lives first for one game (the
+    paper's), agent steps first across games (a life is another thing in each game)."""
+    order = ["by-steps", "by-lives", "by-hours"] if several_games else ["by-lives", "by-steps", "by-hours"]
     return (order.index(name) if name in order else len(order), name)
+
+
+def _several_games(summary: pa.Table, experiments: list[str]) -> bool:
+    mine = set(experiments)
+    rows = zip(summary["experiment"].to_pylist(), summary["game"].to_pylist(), strict=True)
+    return len({g for e, g in rows if e in mine}) > 1
 
 
 def _matched(name: str, table: pa.Table, rows: list[int], experiments: list[str], by: str) -> str:
@@ -383,14 +391,18 @@ def _with_ci(i: int, r: dict, value: str, low: str, high: str) -> str:
     return text
 
 
-def _improvement(name: str, table: pa.Table, rows: list[int], experiments: list[str]) -> str:
+def _improvement(
+    name: str, table: pa.Table, rows: list[int], experiments: list[str], several_games: bool = False
+) -> str:
     """The probability of improvement of each row's experiment over each column's, at the
     largest budget of each budget kind where the rows have pairs (every row: below)."""
     data = table.to_pylist()
     need = {"budget_by", "budget", "experiment_x", "experiment_y", "probability_of_improvement"}
     wanted = [i for i in rows if need <= data[i].keys()]
     out = []
-    for by in sorted({data[i]["budget_by"] for i in wanted}, key=lambda b: _budget_order(f"by-{b}")):
+    for by in sorted(
+        {data[i]["budget_by"] for i in wanted}, key=lambda b: _budget_order(f"by-{b}", several_games)
+    ):
         mine = [i for i in wanted if data[i]["budget_by"] == by]
         top = max(data[i]["budget"] for i in mine)
         at = {(data[i]["experiment_x"], data[i]["experiment_y"]): i for i in mine if data[i]["budget"] == top}
@@ -501,10 +513,12 @@ def _group_section(
     keyed = {n: rows for n, t in compare.items() if (rows := _rows_of(t, members))}
     for name, rows in keyed.items():
         shown.setdefault(name, set()).update(rows)
-    for n, name in enumerate(sorted((n for n in keyed if n.startswith("by-")), key=_budget_order)):
+    several = _several_games(summary, members)
+    budgets = sorted((n for n in keyed if n.startswith("by-")), key=lambda n: _budget_order(n, several))
+    for n, name in enumerate(budgets):
         by = name.removeprefix("by-")
         heading = f"Evaluation reward at matched budgets (by {_e(by)})"
-        # the first budget kind (lives, as make compare's BY) open, the others one click away
+        # the first budget kind (make compare's default BY) open, the others one click away
         out.append(
             f"<h4>{heading}</h4>" if n == 0 else f'<details class="budget"><summary>{heading}</summary>'
         )
@@ -518,7 +532,9 @@ def _group_section(
         )
     if "improvement" in keyed:
         out.append("<h4>Probability of improvement</h4>")
-        out.append(_improvement("improvement", compare["improvement"], keyed["improvement"], members))
+        out.append(
+            _improvement("improvement", compare["improvement"], keyed["improvement"], members, several)
+        )
         out.append(_details("improvement", compare["improvement"], keyed["improvement"]))
         out.append(_left_out(compare["improvement"]))
     for name in sorted(n for n in keyed if not n.startswith("by-") and n != "improvement"):

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 from pathlib import Path
 
@@ -526,3 +527,18 @@ def test_a_publish_with_pairs_of_two_games_is_refused_before_anything_is_written
     ):
         publish(tmp_path / "runs", games_results, [breakout, pong], out, PROTOCOL, pairs=[(breakout, pong)])
     assert not out.exists() and not (tmp_path / "pub").exists()
+
+
+@pytest.mark.unit
+def test_the_open_budget_table_is_steps_across_games_and_lives_for_one_game(games_results):
+    """The matched-budget table open on the page is make compare's default BY: agent steps for
+    a group of several games (a life is another thing in each), training lives for one game."""
+
+    def budget_headings(experiments: list[str]) -> list[str]:
+        html = report.write_report(games_results, None, experiments).read_text()
+        return re.findall(r"(<h4>|<summary>)Evaluation reward at matched budgets \(by (\w+)\)", html)
+
+    both = budget_headings([])
+    assert both[0] == ("<h4>", "steps") and ("<summary>", "lives") in both
+    one = budget_headings([AGENT_GAMES["breakout"]])
+    assert one[0] == ("<h4>", "lives") and ("<summary>", "steps") in one
