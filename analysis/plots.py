@@ -245,7 +245,9 @@ def q_values_plot(q_values: np.ndarray, action_names: list[str], title: str, pat
 
 def _of_seeds(n: int, lead: str = "") -> str:
     """A legend's seed count: one seed is said so (no IQM, no band), never "1 seeds"."""
-    return "1 seed" if n == 1 else f"{lead}{n} seeds"
+    from jobs.inputs import seeds_text
+
+    return seeds_text(n) if n == 1 else f"{lead}{seeds_text(n)}"
 
 
 def search_plot(
