@@ -491,7 +491,11 @@ def _selected_runs(args: argparse.Namespace, sweeps: list | None = None) -> list
             raise SpecError(f"SWEEP={_shown(args.sweep)}: no sweep of that name under {args.runs}")
         if sweeps is not None:
             sweeps.append(found)
-        return [r for r in all_runs(Path(args.runs)) if r.experiment in found.cells]
+        runs = [r for r in all_runs(Path(args.runs)) if r.experiment in found.cells]
+        if getattr(args, "seed", None) not in (None, ""):  # that seed of every cell
+            seed = parse_seed(str(args.seed))
+            runs = [r for r in runs if r.seed == seed]
+        return runs
     if not args.exp:
         raise SpecError("EXP is required, e.g. make logs EXP=image-50k-buffer SEED=0")
     runs = [r for r in all_runs(Path(args.runs)) if r.root.parent.name == args.exp]
@@ -533,8 +537,14 @@ def cmd_cancel(args: argparse.Namespace) -> int:
 
     sweeps: list = []
     selected = []  # (run, its job.json while a job of it lives, else None)
+    if args.sweep and args.exp:  # else EXP alone would count, and a search be marked whole
+        raise SpecError(
+            f"give SWEEP or EXP, not both: SWEEP={_shown(args.sweep)} cancels every run of the sweep "
+            f"(SEED: that seed of each cell), EXP={_shown(args.exp)} that experiment's runs"
+        )
     searched = Path(args.runs) / str(args.sweep or "") / "search.json"
-    if args.sweep and searched.exists():
+    whole = args.seed in (None, "")  # a search is stopped as a whole only by a cancel of all of it
+    if args.sweep and searched.exists() and whole:
         # before any signal: no decision an ending evaluation makes submits more of the search
         from jobs.search import CANCELLED_MARK
 

@@ -43,7 +43,7 @@ from pathlib import Path
 from typing import Any
 
 from dqn_core.metrics import atomic_write_text
-from dqn_core.run_folder import RunFolder
+from dqn_core.run_folder import SEED_PREFIX, RunFolder, find_runs
 from dqn_core.schedules import checkpoint_steps
 from dqn_core.spec import shown
 from jobs import follow, ledger
@@ -125,6 +125,10 @@ def parse_space(text: str, experiment: str, overrides: list[str]) -> list[Param]
         )
     load_experiment(experiment, None, overrides)  # the experiment and OVERRIDES first: their own message
     given = [o.partition("=")[0].strip() for o in overrides]
+    for key in ("resources.budget_steps", "seed"):  # each trial's own: a second one fails each trial
+        inside = next((o for o in given if overlap(key, o)), None)
+        if inside is not None:
+            raise SpecError(f"OVERRIDES {shown(inside)}: not given to a search ({NOT_SEARCHED[key]})")
     params: dict[str, Param] = {}
     for item in items:
         key, sep, raw = item.partition("=")
@@ -221,15 +225,17 @@ def _range(key: str, raw: str, found: re.Match, experiment: str, overrides: list
         raise SpecError(
             f"SPACE {key}={shown(raw)}: a range needs a number field; give the values instead ({key}=a,b)"
         )
-    integer = all(isinstance(b, int) for b in read) and all(isinstance(b, int) for b in (low, high))
-    if not integer:
-        low, high = float(low), float(high)
+    # the field's type decides, not how the bounds were typed: 1.0..5.0 or 1e4..1e5 on an integer
+    # field samples integers (the spec reads such bounds back as ints, a fraction it refuses)
+    integer = all(isinstance(b, int) for b in read)
+    low, high = (int(read[0]), int(read[1])) if integer else (float(low), float(high))
     return Param(key, (), low, high, log, integer)
 
 
 def parse_trials(text: str | None) -> int:
     raw = "" if text is None else str(text).strip()
-    if not (raw.isascii() and raw.isdigit()) or not 1 <= int(raw[:7]) <= MAX_TRIALS:
+    digits = raw.lstrip("0")[:7]  # leading zeros are no more trials, and no huge int is parsed
+    if not (raw.isascii() and raw.isdigit()) or not 1 <= int(digits or "0") <= MAX_TRIALS:
         raise SpecError(
             f"TRIALS={shown(raw)}: expected a whole number from 1 to {MAX_TRIALS} (the trials to sample)"
         )
@@ -809,7 +815,15 @@ def _decide(
         decision = _decision(folder, cfg, study, trial, k, score)
         _apply(folder, cfg, study, trial, decision, say)
     again = _fill(folder, cfg, study, records, backend, say)
-    trained = [r["variant"] for _, r in sorted(records.items()) if r.get("duplicate_of") is None]
+
+    # the grid's cells are trials with runs: one failed before training (its spec refused) has
+    # none, and a cell without runs is a problem that every SWEEP= command names
+    def has_runs(r: dict) -> bool:
+        if r.get("duplicate_of") is not None:
+            return False
+        return r["state"] != "failed" or bool(find_runs(folder.parent, r["variant"]))
+
+    trained = [r["variant"] for _, r in sorted(records.items()) if has_runs(r)]
     write_grid(folder, cfg, trained)
     return [records[n] for n in sorted(records)], again
 
@@ -827,7 +841,8 @@ def _decision(folder: Path, cfg: Config, study, trial: dict, k: int, score: floa
     else:
         prune, attrs = prune_decision(study, cfg, trial["number"], k, score)
         what = "prune" if prune else "promote"
-        reason = _reason(cfg, prune, k, score)
+        best = max([score, *(float(v) for v in trial.get("scores", {}).values())])
+        reason = _reason(cfg, prune, k, score, best)
     decision = {
         "trial": trial["number"], "rung": k, "steps": cfg.rungs[k], "score": score, "decision": what,
         "reason": reason, "system_attrs": attrs, "time": time.time(),
@@ -836,14 +851,17 @@ def _decision(folder: Path, cfg: Config, study, trial: dict, k: int, score: floa
     return decision
 
 
-def _reason(cfg: Config, prune: bool, k: int, score: float) -> str:
+def _reason(cfg: Config, prune: bool, k: int, score: float, best: float | None = None) -> str:
     at = f"at rung {k} ({cfg.rungs[k]} steps) with {score:.4g}"
+    if cfg.pruner == "median" and best is not None and best != score:
+        at += f" (its best so far {best:.4g})"
     if cfg.pruner == "none":
         return f"promoted {at}: no pruner"
     rule = {
         "sha": f"successive halving keeps the best 1/{REDUCTION_FACTOR} of the trials scored at this rung",
         "hyperband": f"Hyperband: its bracket's successive halving keeps the best 1/{REDUCTION_FACTOR}",
-        "median": "the median pruner stops a trial below the median of the completed trials at this rung",
+        "median": "the median pruner stops a trial whose best score so far is below the median of the "
+        "completed trials at this rung",
     }[cfg.pruner]
     return f"{'pruned' if prune else 'promoted'} {at}: {rule}"
 
@@ -1174,11 +1192,33 @@ def configure(args) -> tuple[Config, Path]:
         name, args.exp, space, sampler, pruner, rungs, seeds, overrides, trials, max_running,
         str(results_root.resolve()), cluster,
     )  # fmt: skip
+    _refuse_foreign_folder(folder_of(runs_root, name), name)
     old = read_config(folder_of(runs_root, name))
     if old is not None:
         check_same(old, cfg)
         cfg.results = old.results  # the trials' tables never split over two roots
     return cfg, runs_root
+
+
+def _refuse_foreign_folder(folder: Path, name: str) -> None:
+    """A search writes ``search.json`` and ``sweep.json`` into ``RUNS/<NAME>``: never into a
+    sweep's folder (its grid would be replaced) or an experiment's (its runs read as a search)."""
+    if (folder / "search.json").exists():
+        return  # this search's own folder (resumed; a torn record is named later)
+    if (folder / "sweep.json").is_file():
+        held = "a sweep's grid (sweep.json)"
+    elif any(p.is_dir() and p.name.startswith(SEED_PREFIX) for p in _children(folder)):
+        held = f"the runs of experiment {name!r} (seed-<n> folders)"
+    else:
+        return
+    raise SpecError(f"NAME={name}: {folder} already holds {held}; give the search another NAME")
+
+
+def _children(folder: Path) -> list[Path]:
+    try:
+        return list(folder.iterdir())
+    except OSError:  # not there (a new search) or not a folder
+        return []
 
 
 def cmd_search(args) -> int:
@@ -1201,8 +1241,18 @@ def cmd_search(args) -> int:
     )
     if not args.wait:
         return 0
+    # the polls decide as a trial's evaluation does: what a user cancels while this waits
+    # stays cancelled (this make search resumed only what was cancelled before it)
+    backend = Runs(runs_root, automatic=True)
     while not finished(folder, cfg):
         time.sleep(POLL_S)
+        if (folder / CANCELLED_MARK).exists():
+            print(
+                f"search {cfg.search} was cancelled (make cancel) while this waited: make search again "
+                "resumes it",
+                file=sys.stderr,
+            )
+            return 1
         decide(folder, backend)
     print("\n".join(status_lines(runs_root, cfg.search, backend)))
     failed = [t["number"] for t in all_trials(folder) if t["state"] == "failed"]

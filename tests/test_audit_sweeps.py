@@ -274,3 +274,30 @@ def test_a_one_game_analyze_is_not_the_runs_evaluation_for_status_or_the_resubmi
     assert rerun.returncode == 0 and "already finished" in rerun.stdout and "nothing to do" in rerun.stdout, (
         rerun.stdout + rerun.stderr
     )
+
+
+@pytest.mark.unit
+def test_cancel_of_a_sweep_keeps_to_seed_and_refuses_exp_beside_it(tmp_path, capsys):
+    import argparse
+
+    from jobs.__main__ import _selected_runs, main
+
+    runs = tmp_path / "runs"
+    found = sw.expand("smoke-ram", SWEEP, [])
+    for spec in sw.specs(found, [], [0, 1]):
+        run = RunFolder.of(runs, spec.name, spec.seed)
+        run.root.mkdir(parents=True)
+        run.spec_path.write_text(spec.to_json())
+        sw.write_record(run, found.record(next(c for c in found.cells if c.name == spec.name), []))
+    sw.write_grid(runs, found)
+    args = argparse.Namespace(sweep=NAME, exp=None, seed="1", runs=str(runs))
+    chosen = sorted((r.experiment, r.seed) for r in _selected_runs(args))
+    assert chosen == [(CELLS[1], 1), (CELLS[0], 1)]  # seed 1 of every cell, not every seed
+    before = sorted(p.relative_to(runs) for p in runs.rglob("*"))
+    assert main(["cancel", "--runs", str(runs), "--sweep", NAME, "--exp", CELLS[0]]) == 2
+    assert "give SWEEP or EXP, not both" in capsys.readouterr().err
+    assert sorted(p.relative_to(runs) for p in runs.rglob("*")) == before  # no cancel recorded
+    # a search cancelled for one seed is not cancelled whole: its other trials are still decided
+    (runs / NAME / "search.json").write_text("{}")
+    assert main(["cancel", "--runs", str(runs), "--sweep", NAME, "--seed", "1"]) == 0
+    assert not (runs / NAME / "cancelled").exists()

@@ -74,7 +74,10 @@ REFUSALS = [
         {"space": "agent.learning_rate=1e-3,2e-3", "overrides": "agent.learning_rate=1e-4"},
         "also given in OVERRIDES",
     ),
+    ({"overrides": f"{TINY} resources.budget_steps=3000"}, "OVERRIDES 'resources.budget_steps': not given"),
+    ({"overrides": f"{TINY} seed=3"}, "OVERRIDES 'seed': not given to a search (SEEDS gives the seeds)"),
     ({"trials": "0"}, "TRIALS='0': expected a whole number"),
+    ({"trials": "0000"}, "TRIALS='0000': expected a whole number"),
     ({"trials": ""}, "TRIALS='': expected a whole number"),
     ({"trials": "3x"}, "TRIALS='3x'"),
     ({"pruner": "asha2"}, "PRUNER='asha2': not one of sha, hyperband, median, none"),
@@ -718,3 +721,86 @@ def test_a_pruned_trials_run_reads_pruned_with_its_reason_and_a_torn_trial_is_le
     assert status.pruned_reason(run, 150) is None  # trained on by hand since: not the pruner's stop
     (folder / "trials" / "0.json").write_text("[1, 2]")
     assert status.pruned_reason(run) is None and s.all_trials(folder) == []
+
+
+@pytest.mark.unit
+def test_an_integer_field_samples_integers_however_its_bounds_are_typed():
+    for text in ("replay.n_step=1.0..5.0", "replay.n_step=1..5"):
+        (p,) = s.parse_space(text, "cartpole", [])
+        assert (p.low, p.high, p.integer) == (1, 5, True), text
+    (p,) = s.parse_space("replay.capacity=1e4..1e5", "cartpole", [])
+    assert (p.low, p.high, p.integer) == (10_000, 100_000, True)
+    (p,) = s.parse_space("agent.max_grad_norm=1..5", "cartpole", [])  # a float field: floats
+    assert (p.low, p.high, p.integer) == (1.0, 5.0, False) and isinstance(p.low, float)
+    assert s.parse_trials("0005") == 5
+
+
+@pytest.mark.unit
+@pytest.mark.parametrize("held", ["sweep", "experiment"])
+def test_a_search_never_takes_a_sweeps_or_an_experiments_folder(tmp_path, capsys, held):
+    runs = tmp_path / "runs"
+    if held == "sweep":
+        name, mine = "cartpole.sweep-lr", runs / "cartpole.sweep-lr" / "sweep.json"
+        mine.parent.mkdir(parents=True)
+        mine.write_text('{"sweep": "cartpole.sweep-lr", "cells": ["cartpole.lr-0.001"]}')
+    else:
+        name, mine = "cartpole", runs / "cartpole" / "seed-0" / "spec.json"
+        mine.parent.mkdir(parents=True)
+        mine.write_text("{}")
+    before = sorted(p.relative_to(runs) for p in runs.rglob("*"))
+    assert main(_args(tmp_path, name=name)) == 2
+    err = capsys.readouterr().err
+    assert f"NAME={name}: " in err and "give the search another NAME" in err, err
+    assert sorted(p.relative_to(runs) for p in runs.rglob("*")) == before  # nothing written there
+
+
+@pytest.mark.unit
+def test_make_search_wait_stops_at_a_cancel_and_never_resubmits_what_it_stopped(
+    tmp_path, monkeypatch, capsys
+):
+    backend = Scores()
+    made: list[bool] = []
+
+    def runs_backend(runs_root, automatic=False):
+        made.append(automatic)
+        backend.automatic = automatic
+        return backend
+
+    real = s.decide
+    passes: list[int] = []
+
+    def decide_then_cancel(folder, b, say=print):
+        if len(passes) > 3:
+            raise RuntimeError("make search WAIT=1 kept deciding after the cancel")
+        out = real(folder, b, say)
+        passes.append(len(backend.trained))
+        (folder / s.CANCELLED_MARK).write_text("make cancel SWEEP\n")  # make cancel, while it waits
+        return out
+
+    monkeypatch.setattr(s, "Runs", runs_backend)
+    monkeypatch.setattr(s, "decide", decide_then_cancel)
+    monkeypatch.setattr(s, "POLL_S", 0.0)
+    assert main([*_args(tmp_path, trials="4"), "--wait"]) == 1
+    err = capsys.readouterr().err
+    assert "was cancelled (make cancel) while this waited" in err, err
+    assert len(passes) == 1 and len(backend.trained) == passes[0] > 0  # nothing decided after the cancel
+    assert made == [False, True]  # the polls decide as an evaluation does: a cancel holds
+    assert (tmp_path / "runs" / "cartpole.search-lr" / s.CANCELLED_MARK).exists()  # still cancelled
+
+
+@pytest.mark.unit
+def test_a_trial_failed_before_training_is_no_cell_of_the_searchs_grid(tmp_path):
+    folder, _ = _search(tmp_path, trials=2)
+    backend = Scores()
+    backend.check = lambda cfg, trial: "refused: test" if trial["number"] == 0 else None
+    s.decide(folder, backend, lambda line: None)
+    assert _states(folder)[0][0] == "failed"
+    grid = json.loads((folder / "sweep.json").read_text())
+    assert grid["cells"] == ["cartpole.search-lr.t1"]
+
+
+@pytest.mark.unit
+def test_the_median_pruners_reason_names_the_best_score_it_judged(tmp_path):
+    cfg = _search(tmp_path, pruner="median")[1]
+    reason = s._reason(cfg, False, 1, 100.0, best=300.0)
+    assert "with 100 (its best so far 300)" in reason and "best score so far is below the median" in reason
