@@ -458,7 +458,10 @@ def cmd_status(args: argparse.Namespace) -> int:
 
     for name, found in sorted(sweeps.items()):
         if (Path(args.runs) / name / "search.json").exists():  # a search: its trials are its cells
-            print(f"\nsearch {name}: {len(found.cells)} trials (its decisions: make status SEARCH={name})")
+            print(  # its cells are the trials that trained: no duplicate, none refused before training
+                f"\nsearch {name}: {len(found.cells)} trials with runs (every trial and its decision: "
+                f"make status SEARCH={name})"
+            )
         else:
             print(f"\nsweep {name}: {len(found.cells)} cells")
         values = {cell: cell_values(Path(args.runs), cell) for cell in found.cells}
@@ -546,9 +549,10 @@ def cmd_cancel(args: argparse.Namespace) -> int:
     whole = args.seed in (None, "")  # a search is stopped as a whole only by a cancel of all of it
     if args.sweep and searched.exists() and whole:
         # before any signal: no decision an ending evaluation makes submits more of the search
-        from jobs.search import CANCELLED_MARK
+        from jobs.search import CANCELLED_MARK, wait_for_decision
 
         (searched.parent / CANCELLED_MARK).write_text("make cancel SWEEP: make search again resumes it\n")
+        wait_for_decision(searched.parent)  # a pass past its check of the mark: what it submits, too
     for run in _selected_runs(args, sweeps):
         info = job_info(run)
         selected.append((run, info))

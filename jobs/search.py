@@ -540,6 +540,21 @@ def decide_lock(folder: Path) -> Iterator[None]:
         os.close(fd)
 
 
+def wait_for_decision(folder: Path, say: Callable[[str], None] = print) -> None:
+    """Return once no decision pass runs on the search in ``folder``: a cancel, once it has
+    marked the search, waits for a pass already past its check of the mark, so that what that
+    pass submits is on disk (run folders, ``sweep.json``) when the cancel lists the runs."""
+    fd = os.open(folder / ".decide.lock", os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            say(f"{folder}: waiting for the decision under way to end, to cancel what it submits")
+            fcntl.flock(fd, fcntl.LOCK_EX)
+    finally:
+        os.close(fd)
+
+
 # --- what the runs say, and what trains them ----------------------------------------------
 
 
@@ -1196,6 +1211,12 @@ def configure(args) -> tuple[Config, Path]:
     old = read_config(folder_of(runs_root, name))
     if old is not None:
         check_same(old, cfg)
+        if old.results != cfg.results:
+            print(
+                f"note: RESULTS={cfg.results} ignored: search {name} keeps its results in {old.results} "
+                "(the trials' tables never split over two roots)",
+                file=sys.stderr,
+            )
         cfg.results = old.results  # the trials' tables never split over two roots
     return cfg, runs_root
 

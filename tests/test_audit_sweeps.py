@@ -283,13 +283,7 @@ def test_cancel_of_a_sweep_keeps_to_seed_and_refuses_exp_beside_it(tmp_path, cap
     from jobs.__main__ import _selected_runs, main
 
     runs = tmp_path / "runs"
-    found = sw.expand("smoke-ram", SWEEP, [])
-    for spec in sw.specs(found, [], [0, 1]):
-        run = RunFolder.of(runs, spec.name, spec.seed)
-        run.root.mkdir(parents=True)
-        run.spec_path.write_text(spec.to_json())
-        sw.write_record(run, found.record(next(c for c in found.cells if c.name == spec.name), []))
-    sw.write_grid(runs, found)
+    _two_seeds(runs, sw.expand("smoke-ram", SWEEP, []))
     args = argparse.Namespace(sweep=NAME, exp=None, seed="1", runs=str(runs))
     chosen = sorted((r.experiment, r.seed) for r in _selected_runs(args))
     assert chosen == [(CELLS[1], 1), (CELLS[0], 1)]  # seed 1 of every cell, not every seed
@@ -301,3 +295,52 @@ def test_cancel_of_a_sweep_keeps_to_seed_and_refuses_exp_beside_it(tmp_path, cap
     (runs / NAME / "search.json").write_text("{}")
     assert main(["cancel", "--runs", str(runs), "--sweep", NAME, "--seed", "1"]) == 0
     assert not (runs / NAME / "cancelled").exists()
+
+
+def _two_seeds(runs: Path, found: sw.Sweep) -> None:
+    """Seeds 0 and 1 of each of the sweep's cells, as a submit leaves them (no job)."""
+    for spec in sw.specs(found, [], [0, 1]):
+        run = RunFolder.of(runs, spec.name, spec.seed)
+        run.root.mkdir(parents=True)
+        run.spec_path.write_text(spec.to_json())
+        sw.write_record(run, found.record(next(c for c in found.cells if c.name == spec.name), []))
+    sw.write_grid(runs, found)
+
+
+@pytest.mark.unit
+def test_a_search_cancel_waits_for_the_decision_under_way_and_cancels_what_it_submitted(tmp_path, capsys):
+    from jobs import search
+    from jobs.__main__ import main
+
+    runs = tmp_path / "runs"
+    one = sw.expand("smoke-ram", "agent.gamma=0.99", [])  # the grid before the pass submits more
+    _two_seeds(runs, one)
+    (runs / one.name / "search.json").write_text("{}")
+    both = sw.expand("smoke-ram", SWEEP, [])
+    held, release = threading.Event(), threading.Event()
+
+    def a_pass_under_way() -> None:  # past its check of the mark: it submits a trial, then ends
+        with search.decide_lock(runs / one.name):
+            held.set()
+            release.wait(10)
+            new = RunFolder.of(runs, CELLS[1], 0)
+            new.root.mkdir(parents=True)
+            new.spec_path.write_text(sw.specs(both, [], [0])[1].to_json())
+            sw.write_record(new, both.record(both.cells[1], []))
+            grid = json.loads((runs / one.name / "sweep.json").read_text())
+            grid["cells"].append(CELLS[1])
+            (runs / one.name / "sweep.json").write_text(json.dumps(grid))
+
+    thread = threading.Thread(target=a_pass_under_way)
+    thread.start()
+    held.wait(10)
+    threading.Timer(1.0, release.set).start()
+    try:
+        assert main(["cancel", "--runs", str(runs), "--sweep", one.name]) == 0
+    finally:
+        release.set()
+        thread.join()
+    out = capsys.readouterr().out
+    assert "waiting for the decision under way to end" in out
+    assert f"{runs / CELLS[1] / 'seed-0'}: no live job" in out, out  # what the pass submitted: seen
+    assert (runs / one.name / search.CANCELLED_MARK).exists()

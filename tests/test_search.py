@@ -384,6 +384,11 @@ def test_a_changed_space_or_pruner_is_refused_and_more_trials_extend_the_search(
     assert "space:" in capsys.readouterr().err
     assert main(_args(tmp_path, rungs="1500,3000", trials="3")) == 0
     assert "(resumed): 3 trials" in capsys.readouterr().out
+    other = tmp_path / "elsewhere"
+    assert main(_args(tmp_path, rungs="1500,3000", trials="3", results=str(other))) == 0
+    said = capsys.readouterr().err  # resumed where its tables are, and told so
+    assert f"note: RESULTS={other.resolve()} ignored" in said
+    assert f"keeps its results in {(tmp_path / 'results').resolve()}" in said
     assert main(_args(tmp_path, rungs="1500,3000", name="mine")) == 0  # a new name: a new search
     assert (tmp_path / "runs" / "mine" / "journal.log").exists()
 
