@@ -61,6 +61,35 @@ def _python_command(slots: Path | None = None, max_running: int = 0, job_folder:
     return f"sh -c {shlex.quote(script)} {shlex.quote(sys.executable)}"
 
 
+SUBMITIT_CONTROLLER = "submitit.local._local"  # what submitit starts a local job's controller as
+OUR_CONTROLLER = "jobs.local_controller"
+
+
+class LocalExecutor(submitit.LocalExecutor):
+    """submitit's local executor whose job controller is :mod:`jobs.local_controller`: the same
+    controller, without submitit's cap of 6 starts (a timeout's requeue past it was dropped).
+    Everything else (the controller's environment, its job id, the logs) is submitit's own."""
+
+    def _submit_command(self, command: str) -> Any:
+        import submitit.local.local as local
+
+        real = local.subprocess
+
+        class _Popen:  # only the controller's command line changes, only in this call
+            @staticmethod
+            def Popen(cmd: Any, *args: Any, **kwargs: Any) -> Any:
+                if not (isinstance(cmd, list) and cmd[1:3] == ["-m", SUBMITIT_CONTROLLER]):
+                    why = f"submitit starts its local controller as {cmd!r}, not as -m {SUBMITIT_CONTROLLER}"
+                    raise RuntimeError(why)
+                return real.Popen([cmd[0], "-m", OUR_CONTROLLER, *cmd[3:]], *args, **kwargs)
+
+        local.subprocess = _Popen  # type: ignore[assignment]
+        try:
+            return super()._submit_command(command)
+        finally:
+            local.subprocess = real
+
+
 def interruptible_children() -> None:
     """Undo an ignored SIGINT before local jobs start: a process started from a background
     shell (``nohup make submit ... &``) ignores SIGINT, every child inherits that, and the
@@ -91,9 +120,7 @@ def make_executor(
     python = _python_command(slots, max_running or 0, folder if cluster == "local" else None)
     if cluster == "local":  # the local executor itself: AutoExecutor hides its timeout options
         interruptible_children()
-        executor = submitit.LocalExecutor(
-            folder=folder, max_num_timeout=SUBMITIT_NEVER_REFUSES, python=python
-        )
+        executor = LocalExecutor(folder=folder, max_num_timeout=SUBMITIT_NEVER_REFUSES, python=python)
     else:
         executor = submitit.AutoExecutor(
             folder=folder,

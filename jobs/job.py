@@ -160,8 +160,8 @@ class TrainingJob:
             # CLUSTER=debug runs in the submitting process: nothing can requeue it
             requeueable = env.activated() and env.cluster != "debug"
             if crashes <= spec.resources.max_failures and requeueable:
-                # submitit's local controller reruns a job 6 times at most: retry in this process,
-                # unless CUDA was in use (a sticky CUDA error needs a fresh process)
+                # locally, retry in this process (no new Python and torch to start), unless
+                # CUDA was in use (a sticky CUDA error needs a fresh process)
                 if env.cluster == "local" and not torch.cuda.is_initialized():
                     log.info("crash %d of %d allowed: retrying", crashes, spec.resources.max_failures)
                     return _RETRY

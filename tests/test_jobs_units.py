@@ -320,3 +320,21 @@ def test_local_jobs_start_interruptible_from_a_process_that_ignores_sigint():
         assert signal.getsignal(signal.SIGINT) is handler
     finally:
         signal.signal(signal.SIGINT, before)
+
+
+@pytest.mark.unit
+def test_a_local_job_is_restarted_past_submitits_six_starts(tmp_path):
+    """A local run that times out a 7th time is requeued again: submitit's own controller
+    restarts a job that asks for a requeue (exit 144) 6 times at most, then ends silently."""
+    from jobs.executors import LocalExecutor
+
+    count = tmp_path / "starts"
+    executor = LocalExecutor(folder=tmp_path / "submitit")
+    executor.update_parameters(timeout_min=1)
+    requeue_7_times = (
+        f"sh -c 'n=$(cat {count} 2>/dev/null || echo 0); echo $((n + 1)) > {count}; "
+        "[ $n -lt 7 ] && exit 144; exit 0'"
+    )
+    job = executor._submit_command(requeue_7_times)
+    job._process.wait(timeout=60)
+    assert int(count.read_text()) == 8  # 7 requeues and the start that ended it
