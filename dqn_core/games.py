@@ -53,12 +53,18 @@ class Game:
         return tuple(self.action_names[i] for i in self.agent_actions(observation))
 
 
+# ROMs ale-py ships (0.12) that it cannot play for one agent: their loadROM ends the whole
+# process from C ("Attempt to wrap ROM ... failed", exit 1), with no exception to catch, so a
+# job would die before its first step, unrecorded. Multi-player cartridges (PettingZoo's).
+UNPLAYABLE = ("combat", "joust", "maze_craze", "warlords")
+
+
 @functools.lru_cache(maxsize=1)
 def known_games() -> tuple[str, ...]:
-    """Every ROM the installed ale-py ships, by its ALE name (``space_invaders``)."""
+    """Every ROM the installed ale-py ships and can play, by its ALE name (``space_invaders``)."""
     from ale_py import roms
 
-    return tuple(sorted(roms.get_all_rom_ids()))
+    return tuple(sorted(set(roms.get_all_rom_ids()) - set(UNPLAYABLE)))
 
 
 def unknown_game_message(name: str) -> str | None:
@@ -66,6 +72,11 @@ def unknown_game_message(name: str) -> str | None:
     games = known_games()
     if name in games:
         return None
+    if name in UNPLAYABLE:
+        return (
+            "a multi-player ROM the installed ALE ships but cannot load for one agent (its loader "
+            f"ends the process); the {len(games)} playable ones include {', '.join(games[:5])}, ..."
+        )
     close = difflib.get_close_matches(
         name.lower().replace("-", "_").replace(" ", "_"), games, n=5, cutoff=0.5
     )

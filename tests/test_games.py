@@ -153,3 +153,35 @@ def test_a_checkpoint_of_another_game_is_evaluated_with_that_games_actions(tmp_p
     (row,) = tables.read(results, "summary").to_pylist()
     assert row["game"] == "ms_pacman" and row["checkpoint_step"] == 100
     assert row["human_normalized_mean"] == pytest.approx((row["reward_mean"] - 307.3) / (6951.6 - 307.3))
+
+
+LOAD_EACH = """
+import sys
+import ale_py
+from ale_py import roms
+ale_py.ALEInterface.setLoggerMode(ale_py.LoggerMode.Error)
+for name in sys.argv[1:]:
+    ale_py.ALEInterface().loadROM(roms.get_rom_path(name))
+"""
+
+
+@pytest.mark.unit
+def test_every_game_env_game_accepts_loads_and_the_unplayable_roms_are_refused():
+    """ALE ends the process (C exit) on a ROM it cannot play, so each game validation accepts is
+    loaded here in a child; each refused one is checked to be such a ROM still (a newer ale-py
+    that plays it should have it accepted)."""
+    import subprocess
+    import sys
+
+    from dqn_core.games import UNPLAYABLE, known_games
+    from jobs.catalogue import SpecError, load_experiment
+
+    def load(*names: str) -> subprocess.CompletedProcess:
+        return subprocess.run([sys.executable, "-c", LOAD_EACH, *names], capture_output=True, timeout=600)
+
+    playable = load(*known_games())
+    assert playable.returncode == 0, playable.stderr[-2000:]
+    for name in UNPLAYABLE:
+        assert load(name).returncode != 0, f"{name} loads now: take it off games.UNPLAYABLE"
+        with pytest.raises(SpecError, match=f"env.game: '{name}': a multi-player ROM"):
+            load_experiment("smoke-ram", overrides=[f"env.game={name}"])
