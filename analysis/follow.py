@@ -263,9 +263,16 @@ def _evaluate_pending(
         total.unevaluable.update(report.unevaluable)  # one checkpoint, counted once over passes
         if report.evaluated == 0:  # nothing new evaluable: the next start tries again
             break
-    total.skipped_bad = len(total.unevaluable)
     corrupt = [d for d, why in total.unevaluable.items() if why.startswith(FAILS_VERIFICATION)]
     total.set_aside = set_aside(run, corrupt)
+    kept = [d for d in corrupt if total.set_aside.get(d.name) == ck.WEIGHTS_KEPT]
+    if kept:  # whole again as weights (only their replay was bad): evaluated now, not waiting
+        for d in kept:
+            total.unevaluable.pop(d, None)
+        report = analyze(runs_root, results, run.experiment, run.seed, protocol, slot=slot)
+        total.evaluated += report.evaluated
+        total.episodes += report.episodes
+    total.skipped_bad = len(total.unevaluable)
     return total
 
 
@@ -296,9 +303,8 @@ def set_aside(run: RunFolder, corrupt: list[Path]) -> dict[str, str]:
                     continue  # whole now (rewritten since): evaluated by the next start
                 except ck.CheckpointError:
                     pass
-                dest = ck.quarantine(folder)
+                out[folder.name] = ck.set_aside_corrupt(folder)  # weights kept where only its replay is bad
                 record.pop(folder.name, None)
-                out[folder.name] = f"moved aside to {dest.name}"
     except RunBusy:
         for folder in corrupt:
             record[folder.name] = checkpoint_signature(folder)

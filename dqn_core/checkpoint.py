@@ -10,6 +10,7 @@ Older checkpoints' plain ``.npy`` files still load.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import io
 import json
@@ -248,7 +249,12 @@ def verify(folder: Path, deep: bool = True) -> Checkpoint:
     """Check every file the manifest lists (size, and sha256 when ``deep``; ``state.json``'s
     sha256 always)."""
     manifest = read_manifest(folder)
-    for rel, meta in manifest["files"].items():
+    _verify_files(folder, manifest["files"], deep)
+    return Checkpoint(folder, int(manifest["step"]), bool(manifest["has_replay"]), manifest)
+
+
+def _verify_files(folder: Path, files: dict[str, Any], deep: bool) -> None:
+    for rel, meta in files.items():
         path = folder / rel
         try:  # a file may vanish while we read (a replay pruned by the trainer meanwhile)
             size = path.stat().st_size
@@ -258,7 +264,6 @@ def verify(folder: Path, deep: bool = True) -> Checkpoint:
                 raise CheckpointError(f"{folder}: {rel} fails its sha256 check")
         except (FileNotFoundError, IsADirectoryError, NotADirectoryError):
             raise CheckpointError(f"{folder}: {rel} is missing") from None
-    return Checkpoint(folder, int(manifest["step"]), bool(manifest["has_replay"]), manifest)
 
 
 def step_of_name(folder: Path) -> int | None:
@@ -291,9 +296,11 @@ def latest_verified(
             ckpt = verify(folder, deep=deep)
         except CheckpointError as e:
             log.warning("skipping checkpoint: %s", e)
-            if set_aside and (folder / MANIFEST).exists():
-                quarantine(folder)
-            continue
+            if not (set_aside and (folder / MANIFEST).exists()):
+                continue
+            if set_aside_corrupt(folder) != WEIGHTS_KEPT:
+                continue
+            ckpt = verify(folder, deep=deep)  # its weights, verified: no replay now
         if need_replay and not ckpt.has_replay:
             continue
         return ckpt
@@ -363,10 +370,49 @@ def prune_replays(checkpoints_dir: Path, keep_last: int) -> None:
                 continue
             kept += 1
             continue
-        manifest["files"] = {k: v for k, v in manifest["files"].items() if not k.startswith("replay/")}
-        manifest["has_replay"] = False
-        _write_manifest(folder, manifest)
+        _drop_replay_from_manifest(folder, manifest)
         shutil.rmtree(folder / "replay", ignore_errors=True)
+
+
+def _drop_replay_from_manifest(folder: Path, manifest: dict[str, Any]) -> None:
+    """The manifest without the replay, rewritten before any replay file goes: a crash in
+    between leaves extra files, never a manifest that lists missing ones."""
+    manifest["files"] = {k: v for k, v in manifest["files"].items() if not k.startswith("replay/")}
+    manifest["has_replay"] = False
+    _write_manifest(folder, manifest)
+
+
+WEIGHTS_KEPT = "its replay set aside, its weights kept (whole again, without a replay)"
+
+
+def set_aside_corrupt(folder: Path) -> str:
+    """A committed checkpoint that fails verification, out of the readers' way: its replay
+    alone where only that is bad (:func:`_keep_weights_of`), else the whole folder
+    (:func:`quarantine`). Says which."""
+    if _keep_weights_of(folder):
+        return WEIGHTS_KEPT
+    return f"moved aside to {quarantine(folder).name}"
+
+
+def _keep_weights_of(folder: Path) -> bool:
+    """Where only a checkpoint's replay fails verification, keep the rest: its replay goes
+    aside (``corrupt-replay-*``, never read) and its manifest stops listing it, so a resume
+    starts from these weights (with an empty replay) and the analysis evaluates them, where
+    setting the whole checkpoint aside lost up to one checkpoint interval of training."""
+    try:
+        manifest = read_manifest(folder)
+        if not manifest["has_replay"]:
+            return False
+        weights = {k: v for k, v in manifest["files"].items() if not k.startswith("replay/")}
+        _verify_files(folder, weights, deep=True)
+    except CheckpointError:
+        return False
+    _drop_replay_from_manifest(folder, manifest)
+    aside = folder.with_name(f"corrupt-replay-{folder.name}-{time.strftime('%Y%m%dT%H%M%S')}-{os.getpid()}")
+    with contextlib.suppress(FileNotFoundError):
+        os.rename(folder / "replay", aside)
+    log.warning("%s: its replay fails verification: set aside (%s), weights kept", folder.name, aside.name)
+    return True
 
 
 def quarantine(folder: Path) -> Path:

@@ -80,6 +80,29 @@ def test_follow_counts_names_and_moves_aside_a_corrupt_checkpoint_off_the_schedu
 
 
 @pytest.mark.unit
+def test_follow_keeps_and_evaluates_the_weights_of_a_checkpoint_whose_replay_alone_is_corrupt(tmp_path):
+    """Its replay set aside, not the whole checkpoint: the weights are evaluated in the same
+    follow, and none waits or is counted as failed."""
+    import shutil
+
+    from jobs.follow import waiting
+
+    runs, results = tmp_path / "runs", tmp_path / "results"
+    run = fake_run(runs, 0, (100, 150, 200), results)
+    old = ck.verify(run.checkpoint_dir(150))
+    model, state = ck.load_torch(old, "model"), ck.load_state(old)
+    shutil.rmtree(old.path)  # written again with a replay, as the newest checkpoint keeps one
+    replay = {"replay/frames": ck.np.arange(64, dtype="uint8")}
+    ck.write_checkpoint(old.path, 150, {"model": model}, replay, state)
+    flip_a_byte(run.checkpoint_dir(150) / "replay" / "frames.npy.zst")
+    out = follow_cli(runs, results)
+    assert "evaluated 3 checkpoints" in out.stdout and "0 failed verification" in out.stdout, out.stdout
+    assert ck.verify(run.checkpoint_dir(150)).has_replay is False
+    assert len(list(run.checkpoints.glob("corrupt-replay-step-0000000150-*"))) == 1
+    assert not list(run.checkpoints.glob("corrupt-step-*")) and waiting(run, results) == []
+
+
+@pytest.mark.unit
 def test_a_corrupt_checkpoint_met_while_an_attempt_holds_the_run_never_waits(tmp_path):
     """While a training attempt holds the run folder nothing but it may move its checkpoints:
     the evaluation leaves the corrupt one where it is, and neither jobs.follow.waiting nor

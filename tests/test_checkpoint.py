@@ -122,3 +122,27 @@ def test_checkpoints_written_before_compression_still_load(tmp_path):
     assert np.array_equal(ck.load_array(v, "position"), old)
     out = np.zeros_like(old)
     assert np.array_equal(ck.load_array(v, "position", out=out), old) and np.array_equal(out, old)
+
+
+def test_a_corrupt_replay_alone_keeps_its_checkpoints_weights(tmp_path, caplog):
+    """The trainer's resume: no whole replay anywhere, so the newest whole weights; those of a
+    checkpoint whose replay alone is corrupt are kept (its replay set aside), not lost with it."""
+    write(tmp_path, 100, replay=False)  # an older one, its replay pruned
+    newest = write(tmp_path, 200)
+    frames = newest.path / "replay" / "frames.npy.zst"
+    raw = bytearray(frames.read_bytes())
+    raw[-1] ^= 0xFF  # the same size: only its sha256 tells
+    frames.write_bytes(bytes(raw))
+    assert ck.latest_verified(tmp_path, need_replay=True, set_aside=True) is None
+    got = ck.latest_verified(tmp_path, need_replay=False, set_aside=True)
+    assert got is not None and (got.step, got.has_replay) == (200, False)
+    assert torch.equal(ck.load_torch(got, "model")["w"], torch.full((3,), 200.0))
+    assert ck.verify(newest.path).has_replay is False  # whole again, as weights: evaluable
+    (aside,) = tmp_path.glob("corrupt-replay-step-0000000200-*")
+    assert (aside / "frames.npy.zst").read_bytes() == bytes(raw)  # kept for a look, never read
+    assert "weights kept" in caplog.text
+    # bad weights still set the whole checkpoint aside: the older weights are next
+    model = newest.path / "model.pt"
+    model.write_bytes(model.read_bytes()[:-1] + bytes([model.read_bytes()[-1] ^ 0xFF]))
+    assert ck.latest_verified(tmp_path, need_replay=False, set_aside=True).step == 100
+    assert len(list(tmp_path.glob("corrupt-step-0000000200-*"))) == 1

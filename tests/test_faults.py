@@ -34,10 +34,10 @@ def rows(run: RunFolder) -> list[dict]:
 
 
 @pytest.mark.parametrize("num_envs", [1, 2])
-def test_a_corrupt_newest_checkpoint_costs_one_interval_not_the_run(tmp_path, caplog, num_envs):
-    """Item 1: with one kept replay, the newest checkpoint corrupt: resume from the older
-    checkpoint's weights (not step 0), refill the replay, keep the metrics up to that step;
-    with two games side by side too (each game's replay lane refilled)."""
+def test_a_corrupt_newest_replay_costs_the_replay_not_the_weights(tmp_path, caplog, num_envs):
+    """Item 1: with one kept replay, the newest checkpoint's replay corrupt: resume from that
+    checkpoint's own weights (not the older one's, not step 0), refill the replay, keep the
+    metrics up to that step; with two games side by side too (each game's replay lane refilled)."""
     spec = ram_spec(env__num_envs=num_envs)
     run = RunFolder.of(tmp_path, spec.name, spec.seed)
     first = train(spec, run, should_stop=lambda step: step == 1_000)
@@ -47,21 +47,20 @@ def test_a_corrupt_newest_checkpoint_costs_one_interval_not_the_run(tmp_path, ca
     flip_a_bit(run.checkpoint_dir(1_000) / "replay" / f"{lane}frames.npy.zst")
     steps_before = {r["step"] for r in rows(run)}
 
-    again = train(spec, run, should_stop=lambda step: step == 1_200)
-    assert (again.status, again.step) == ("stopped", 1_200)
-    assert "resumed from the weights of step-0000000500 at step 500" in caplog.text
+    again = train(spec, run)
+    assert (again.status, again.step) == ("finished", 1_500)
+    assert "resumed from the weights of step-0000001000 at step 1000" in caplog.text
     # the history up to the resumed step survived; nothing after it was kept twice
     after = [r["step"] for r in rows(run)]
-    assert {s for s in steps_before if s <= 500} <= set(after)
+    assert {s for s in steps_before if s <= 1_000} <= set(after)
     assert after == sorted(after) and len(after) == len(set((r["kind"], r["step"]) for r in rows(run)))
-    # the corrupt folder was moved aside, not deleted, and the new 1,000 is whole
-    assert [p.name.startswith("corrupt-step-0000001000") for p in run.checkpoints.iterdir()].count(True) == 1
-    assert ck.verify(run.checkpoint_dir(1_000)).step == 1_000
-    assert ck.verify(run.checkpoint_dir(1_200)).has_replay
+    # the corrupt replay was moved aside, not deleted; 1,000 stays, whole, as weights
+    assert len(list(run.checkpoints.glob("corrupt-replay-step-0000001000-*"))) == 1
+    assert not ck.verify(run.checkpoint_dir(1_000)).has_replay
+    assert ck.verify(run.checkpoint_dir(1_500)).has_replay
     # refilled: no update in the 300 steps after the resume (the learning_starts of the spec)
-    state = ck.load_state(ck.verify(run.checkpoint_dir(1_200)))
-    assert state["counters"]["updates_resume_step"] == 800
-    assert train(spec, run).status == "finished"
+    state = ck.load_state(ck.verify(run.checkpoint_dir(1_500)))
+    assert state["counters"]["updates_resume_step"] == 1_300
 
 
 def test_prune_never_counts_a_corrupt_checkpoint_as_the_kept_replay(tmp_path):
