@@ -52,7 +52,9 @@ class MetricsLog:
         try:
             from torch.utils.tensorboard import SummaryWriter
 
-            self._tb = SummaryWriter(str(tensorboard_dir), purge_step=resume_step or None)
+            # purge_step hides events at or after it: the resume step's own rows stay, as in the JSONL
+            purge = resume_step + 1 if resume_step else None
+            self._tb = SummaryWriter(str(tensorboard_dir), purge_step=purge)
         except ImportError:  # tensorboard is optional at run time; the JSONL copy always exists
             self._tb = None
 

@@ -244,3 +244,26 @@ def test_a_game_that_runs_past_the_evaluation_cap_is_reported_once(tmp_path, mon
     in_play_long = sum(1 for g in counters["playing"] if g["game_steps"] >= 40)
     assert warnings[0].startswith("game 1 has run 40 agent steps without ending")
     assert len(warnings) == ended_long + in_play_long >= 1
+
+
+@pytest.mark.unit
+def test_tensorboard_keeps_the_resume_steps_rows_as_the_jsonl_does(tmp_path):
+    """A resume at step S keeps every row up to S (the checkpoint's) and drops those after it,
+    in train.jsonl and in TensorBoard alike: purge_step=S hid the rows at S too."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    from dqn_core.metrics import MetricsLog
+
+    jsonl, tb = tmp_path / "train.jsonl", tmp_path / "tb"
+    first = MetricsLog(jsonl, tb, resume_step=0)
+    for step in (100, 200, 300):  # the attempt's checkpoint was at 200; it logged 300 and died
+        first.write("train", step, loss=float(step))
+    first.close()
+    again = MetricsLog(jsonl, tb, resume_step=200)
+    again.write("train", 300, loss=-1.0)  # the resumed attempt's own 300
+    again.close()
+    events = EventAccumulator(str(tb), size_guidance={"scalars": 0})
+    events.Reload()
+    shown = [(e.step, e.value) for e in events.Scalars("train/loss")]
+    assert shown == [(100, 100.0), (200, 200.0), (300, -1.0)]
+    assert [json.loads(x)["step"] for x in jsonl.read_text().splitlines()] == [100, 200, 300]
