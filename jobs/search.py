@@ -291,6 +291,12 @@ def parse_rungs(text: str | None, spec: ExperimentSpec) -> list[int]:
         raise SpecError(
             f"RUNGS={shown(text)}: the rung {rungs[-1]} is beyond schedule.total_steps ({s.total_steps})"
         )
+    n = spec.env.num_envs
+    if off := [r for r in rungs if r % n]:  # a rung is a budget: it ends a step of all the games
+        raise SpecError(
+            f"RUNGS={shown(text)}: {', '.join(map(str, off))} not a multiple of env.num_envs ({n}): "
+            f"the games step together, so a trial can stop only at every {n}th agent step"
+        )
     return rungs
 
 

@@ -91,6 +91,7 @@ REFUSALS = [
     ({"rungs": "2000,1500"}, "the rungs must increase"),
     ({"rungs": "2000,5000"}, "beyond schedule.total_steps"),
     ({"rungs": "2k"}, "RUNGS='2k'"),
+    ({"rungs": "1501,3000", "overrides": f"{TINY} env.num_envs=2"}, "1501 not a multiple of env.num_envs"),
     ({"name": "../x"}, "NAME='../x'"),
     ({"exp": "nope"}, "unknown experiment"),
     ({"cluster": "debug"}, "CLUSTER=debug"),

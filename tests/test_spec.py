@@ -54,6 +54,10 @@ def test_overrides_are_validated_like_the_file_and_seed_applies():
         (["env.num_envs=0"], "env.num_envs: Input should be greater than or equal to 1"),
         (["env.num_envs=3"], "replay.capacity (2000) must be a multiple of env.num_envs (3)"),
         (
+            ["env.num_envs=4", "resources.budget_steps=1001"],
+            "resources.budget_steps (1001) must be a multiple of env.num_envs (4)",
+        ),
+        (
             ["env.num_envs=8", "schedule.log_every_steps=500", "schedule.total_steps=3001"],
             "total_steps (3001), schedule.log_every_steps (500) must be multiples of env.num_envs (8)",
         ),
