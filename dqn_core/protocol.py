@@ -17,7 +17,7 @@ from dataclasses import asdict, dataclass
 class Protocol:
     """The paper's evaluation: whole games (to game over: Breakout's 5 lives), epsilon-greedy
     0.01, FIRE after reset (and after each lost life where the run's
-    ``env.fire_after_life_loss`` says so: always for the RAM agent, whose rules say so), a cap
+    ``env.fire_after_life_loss`` says so: always for Breakout's RAM agent, which has no FIRE), a cap
     of 108,000 emulator frames (27,000 agent steps) with truncation recorded, unclipped score."""
 
     episodes: int = 100
