@@ -11,7 +11,6 @@ import logging
 import os
 import sys
 import time
-from collections import deque
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, fields
 from typing import Any, Literal
@@ -61,6 +60,9 @@ class GameCounters:
     game_start: bool = True
 
 
+RECENT_GAMES = 100  # the games game_return_mean100 is the mean of
+
+
 @dataclass
 class Counters:
     """Everything countable about a run; saved in every checkpoint."""
@@ -74,6 +76,9 @@ class Counters:
     # acting refills the replay (0: the schedule's learning_starts alone decides)
     updates_resume_step: int = 0
     playing: list[GameCounters] = field(default_factory=lambda: [GameCounters()])
+    # the newest RECENT_GAMES whole games' returns: a resumed run's game_return_mean100 is the
+    # uninterrupted run's, not a mean of the few games since the resume
+    recent_game_returns: list[float] = field(default_factory=list)
 
     @classmethod
     def fresh(cls, num_envs: int) -> Counters:
@@ -359,7 +364,8 @@ def _count_step(
     env = pieces.envs[k]
     pieces.replay.lanes[k].add_last(env.newest_frame(result.obs))
     c.games += 1
-    report.game(g.game_return)
+    c.recent_game_returns.append(g.game_return)
+    del c.recent_game_returns[:-RECENT_GAMES]
     metrics.write(
         "game",
         c.step,
@@ -399,7 +405,6 @@ class _Report:
         device: torch.device,
     ) -> None:
         self.spec, self.run, self.metrics, self.bar = spec, run, metrics, bar
-        self.recent_games: deque[float] = deque(maxlen=100)
         self.loss_sum = torch.zeros((), device=device)
         self.q_sum = torch.zeros((), device=device)
         self.window_updates = 0
@@ -417,9 +422,6 @@ class _Report:
         self.loss_sum += stats.loss
         self.q_sum += stats.mean_q
         self.window_updates += 1
-
-    def game(self, game_return: float) -> None:
-        self.recent_games.append(game_return)
 
     def step(self, c: Counters, before: int, epsilon: float) -> None:
         """After the agent steps (before, c.step]: a metrics row when a log step is among them."""
@@ -442,8 +444,8 @@ class _Report:
         if self.window_updates:
             row["loss"] = float(self.loss_sum) / self.window_updates
             row["mean_q"] = float(self.q_sum) / self.window_updates
-        if self.recent_games:
-            row["game_return_mean100"] = float(np.mean(self.recent_games))
+        if c.recent_game_returns:
+            row["game_return_mean100"] = float(np.mean(c.recent_game_returns))
         self.metrics.write("train", c.step, **row)
         _report(self.bar, self.spec, c, row, steps_per_s)
         atomic_write_text(self.run.progress, _progress_json(c, total, steps_per_s))

@@ -98,6 +98,12 @@ def test_interrupted_and_resumed_equals_uninterrupted(tmp_path, monkeypatch, nam
     ref = [json.loads(x) for x in straight.metrics_jsonl.read_text().splitlines()]
     assert [(r["kind"], r["step"]) for r in rows] == [(r["kind"], r["step"]) for r in ref]
 
+    # and the mean return of the last 100 games, across the resumes, as if never interrupted
+    def mean100(rs: list[dict]) -> list:
+        return [(r["step"], r.get("game_return_mean100")) for r in rs if r["kind"] == "train"]
+
+    assert mean100(rows) == mean100(ref) and any(v is not None for _, v in mean100(ref))
+
 
 def test_resume_continues_from_the_checkpoint_step_and_a_finished_run_says_so(tmp_path, caplog):
     spec = small_spec(
