@@ -93,6 +93,17 @@ def _known(runs: Path) -> str:
     return ", ".join(names) or "none"
 
 
+def _verified(run, steps: list[int]):
+    """The checkpoints of ``run`` at ``steps`` that verify, in that order."""
+    from dqn_core import checkpoint as ck
+
+    for step in steps:
+        try:
+            yield ck.verify(run.checkpoint_dir(step))
+        except ck.CheckpointError:
+            continue
+
+
 def cmd_evaluate(args: argparse.Namespace) -> int:
     import pyarrow.compute as pc
 
@@ -145,15 +156,17 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         mine = mine.slice(0, 0)
     if mine.num_rows:
         plots.learning_curves(mine, args.exp, results / "plots")
-        for run in runs_of(runs_root, args.exp, seed):  # Q-values along the newest checkpoint's best episode
+        for run in runs_of(runs_root, args.exp, seed):  # Q-values: the newest evaluated one's best episode
             try:
                 spec = spec_of(run)
             except UnreadableSpec:  # in report.bad_runs already
                 continue
             if spec.env.observation == "cartpole":
                 continue
-            newest = ck.latest_verified(run.checkpoints, need_replay=False)
-            if newest is not None and newest.step in set(mine["checkpoint_step"].to_pylist()):
+            pairs = zip(mine["checkpoint_step"].to_pylist(), mine["seed"].to_pylist(), strict=True)
+            evaluated = {step for step, s in pairs if s == spec.seed}  # another seed's row: none of it
+            newest = next((c for c in _verified(run, sorted(evaluated, reverse=True))), None)
+            if newest is not None:
                 from analysis.videos import q_values_for_checkpoint
 
                 q_values_for_checkpoint(results, spec, newest.step, protocol, ck.load_torch(newest, "model"))

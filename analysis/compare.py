@@ -133,8 +133,8 @@ def seed_scores(summary: pa.Table, experiments: list[str], by: str) -> list[tupl
                 if max(r[column] for r in seed_rows) * scale < budget * (1 - 1e-9):
                     continue  # this seed has not been trained to the budget yet
                 within = [r for r in seed_rows if r[column] * scale <= budget * (1 + 1e-9)]
-                if within:
-                    picks.append(max(within, key=lambda r: r[column]))
+                if within:  # the newest: two checkpoints may share a budget (no life lost between)
+                    picks.append(max(within, key=lambda r: (r[column], r["checkpoint_step"])))
             if picks:
                 out.append((float(budget), exp, picks))
     return out

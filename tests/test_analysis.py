@@ -827,3 +827,41 @@ def test_an_interrupted_evaluation_ends_its_workers_at_once(tmp_path):
     assert len(workers) == 2
     # ended by the parent (SIGTERM), not left to play out their shares (exit 0)
     assert [w.exitcode for w in workers] == [-signal.SIGTERM] * 2
+
+
+@pytest.mark.unit
+def test_two_checkpoints_at_one_lives_budget_count_as_the_newest():
+    """No life lost between two checkpoints (Pong, Freeway, dense checkpoints): one budget of
+    lives, where the seed's newer checkpoint is its result, not the older one."""
+    from analysis.compare import seed_scores
+
+    rows = [
+        {"experiment": "x", "seed": 0, "checkpoint_step": 100, "training_lives": 10, "reward_mean": 1.0},
+        {"experiment": "x", "seed": 0, "checkpoint_step": 200, "training_lives": 10, "reward_mean": 5.5},
+    ]
+    ((budget, exp, picks),) = seed_scores(pa.Table.from_pylist(rows), ["x"], "lives")
+    assert (budget, exp, [p["checkpoint_step"] for p in picks]) == (10.0, "x", [200])
+
+
+@pytest.mark.unit
+def test_q_values_follow_each_seeds_own_rows_not_another_seeds_at_the_same_step(tmp_path, capsys):
+    """Seed 0's newest checkpoint unevaluated (here: trained with the old RAM actions) while
+    seed 1 has a row at that step: analyze drew seed 0's Q-values from rows it does not have
+    and stopped with a bare FileNotFoundError after writing the tables."""
+    from analysis.__main__ import main
+    from dqn_core.networks import build_q_network
+    from tests.helpers import untrained_run
+
+    runs = tmp_path / "runs"
+    old = untrained_run(runs, small_spec("smoke-ram", seed=0), (1000,))
+    untrained_run(runs, small_spec("smoke-ram", seed=1), (1000, 2000))
+    net = build_q_network("ram", 3, (128,), small_spec("smoke-ram").agent.mlp_hidden_sizes)
+    state = {"counters": {"lives_lost": 0, "train_wall_s": 1.0}, "action_map": "before-left"}
+    ck.write_checkpoint(old.checkpoint_dir(2000), 2000, {"model": net.state_dict()}, {}, state)
+    argv = ["evaluate", "--exp", "smoke-ram", "--runs", str(runs), "--results", str(tmp_path / "res")]
+    assert main([*argv, "--episodes", "2", "--max-episode-steps", "200"]) == 0, capsys.readouterr().err
+    plots = sorted(p.name for p in (tmp_path / "res" / "plots").glob("q-values-*"))
+    assert plots == [
+        "q-values-smoke-ram-seed-0-step-0000001000.png",
+        "q-values-smoke-ram-seed-1-step-0000002000.png",
+    ]
