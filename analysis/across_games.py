@@ -120,24 +120,35 @@ def group_agents(
     ``science`` (each experiment's stored science, ``tables.science_of_file``), an experiment
     joins an agent only where its science without ``env.game`` equals the agent's (a game
     sweep run with other OVERRIDES is another agent, named by its experiment); one whose
-    science is unknown (rows from before it was stored) joins by its name."""
+    science is unknown (rows from before it was stored) joins by its name. The grouping does
+    not depend on the order given: a sweep's cells (``<agent>.<game>``) are grouped first, so an
+    experiment named as their agent, of other science, never takes the agent's name from them."""
     games = game_of_experiments(summary, experiments)
     science = science or {}
+    listed = [e for e in experiments if e in games]
     members: dict[str, dict[str, str]] = {}
     agent_science: dict[str, dict | None] = {}
-    for exp in experiments:
-        if exp not in games:
-            continue
+    for exp in sorted(listed, key=lambda e: (not e.endswith(f".{games[e]}"), e)):
         game = games[exp]
         agent = exp[: -len(game) - 1] if exp.endswith(f".{game}") else exp
         mine, theirs = _without_game(science.get(exp)), agent_science.get(agent)
         other_science = agent in members and mine is not None and theirs is not None and mine != theirs
         if game in members.get(agent, {}) or other_science:  # not one agent: keep it apart
-            agent = exp
+            agent = _apart(exp, game, members)
         members.setdefault(agent, {})[game] = exp
         if agent_science.get(agent) is None:
             agent_science[agent] = mine
-    return Agents(members)
+    first = {e: i for i, e in enumerate(listed)}
+    return Agents(dict(sorted(members.items(), key=lambda item: min(first[e] for e in item[1].values()))))
+
+
+def _apart(exp: str, game: str, members: dict[str, dict[str, str]]) -> str:
+    """The agent name of an experiment kept apart: its own, or where an agent has that name
+    already (the sweep it is named like), its own with its game."""
+    name, n = exp, 1
+    while name in members:
+        name, n = (f"{exp}.{game}" if n == 1 else f"{exp}.{game}-{n}"), n + 1
+    return name
 
 
 def unscored_games(agents: Agents) -> list[str]:

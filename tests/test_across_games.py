@@ -320,3 +320,18 @@ def test_an_agent_of_unscored_games_only_draws_no_line_and_breaks_nothing(result
         "profile-games-a-steps-1000.png"
     ]
     assert {r["agent"] for r in pq.read_table(results / "compare" / "aggregate.parquet").to_pylist()} == {"a"}
+
+
+@pytest.mark.unit
+def test_the_agents_do_not_depend_on_the_order_the_experiments_are_given_in():
+    """A sweep's cells a.pong and a.freeway, and a Breakout experiment named a of other science:
+    given last it joined the agent a (pooled into its aggregates); given first it split the
+    sweep into one-game agents, so no table across games was written."""
+    game = {"a.pong": "pong", "a.freeway": "freeway", "a": "breakout"}
+    summary = pa.Table.from_pylist([{"experiment": e, "game": g} for e, g in game.items()])
+    cells, other = {"agent": {"lr": 1e-4}, "env": {}}, {"agent": {"lr": 1e-3}, "env": {}}
+    science = {"a.pong": cells, "a.freeway": cells, "a": other}
+    expected = {"a": {"pong": "a.pong", "freeway": "a.freeway"}, "a.breakout": {"breakout": "a"}}
+    for order in (["a.pong", "a.freeway", "a"], ["a", "a.pong", "a.freeway"], ["a.freeway", "a", "a.pong"]):
+        agents = ag.group_agents(summary, order, science)
+        assert agents.members == expected and agents.multi_game() == ["a"], order
