@@ -280,7 +280,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
     from analysis import plots, tables
     from analysis.compare import BUDGETS, PairsAcrossGames, compare
 
-    experiments = args.exps.split()
+    experiments = list(dict.fromkeys(args.exps.split()))  # one named twice is one experiment
     if not experiments:
         raise UsageError('EXPS is required, e.g. EXPS="ram-50k-buffer image-50k-buffer"')
     if args.by not in ("", *BUDGETS):

@@ -865,3 +865,17 @@ def test_q_values_follow_each_seeds_own_rows_not_another_seeds_at_the_same_step(
         "q-values-smoke-ram-seed-0-step-0000001000.png",
         "q-values-smoke-ram-seed-1-step-0000002000.png",
     ]
+
+
+@pytest.mark.unit
+def test_an_experiment_named_twice_in_exps_is_compared_once(tmp_path):
+    from analysis.__main__ import main
+
+    for exp in ("a", "b"):
+        for seed in (0, 1):
+            _hand_summary(tmp_path, exp, seed, [1000, 2000], PROTOCOL.protocol_id)
+    argv = ["compare", "--exps", "a b a", "--results", str(tmp_path), "--by", "steps"]
+    assert main([*argv, "--episodes", str(PROTOCOL.episodes), "--max-episode-steps", "3000"]) == 0
+    rows = pq.read_table(tmp_path / "compare" / "by-steps.parquet").to_pylist()
+    keys = [(r["budget"], r["experiment"]) for r in rows]
+    assert len(keys) == len(set(keys)) == 4
