@@ -358,24 +358,32 @@ def cmd_videos(args: argparse.Namespace) -> int:
     runs = runs_of(runs_root, args.exp, seed)
     if not runs:
         raise UsageError(f"no runs of EXP={args.exp!r} under {runs_root}; runs there: {_known(runs_root)}")
-    count, bad = 0, []
+    bad: list[str] = []
+    todo = []  # (spec, its evaluated steps), every check made before any video is written
     for run in runs:
         try:
             spec = spec_of(run)
         except UnreadableSpec as e:  # the other runs' videos are made; this one is named
             bad.append(str(e))
             continue
+        if spec.env.observation == "cartpole":
+            raise UsageError(f"EXP={args.exp}: CartPole has no screen to record; videos are of Atari games")
         part = tables.partition_dir(results, "episodes", spec.name, spec.seed)
         steps = sorted(int(p.name.split("-")[1]) for p in part.glob(f"ckpt-*-{protocol.protocol_id}.parquet"))
-        if not steps:
-            raise UsageError(
-                f"{spec.name} seed {spec.seed}: nothing evaluated under this protocol; run make analyze first"
-            )
+        todo.append((spec, steps))
+    unevaluated = [spec.seed for spec, steps in todo if not steps]
+    if todo and len(unevaluated) == len(todo):
+        raise UsageError(f"{args.exp}: nothing evaluated under this protocol; run make analyze first")
+    count = 0
+    for spec, steps in todo:
         for step in steps:
             for path in videos_for_checkpoint(results, spec, step, protocol):
                 print(path)
                 count += 1
     print(f"{count} videos under {results}/videos")
+    if unevaluated:  # a queued or just-started seed: the others' videos are made
+        seeds = ", ".join(map(str, unevaluated))
+        print(f"note: {args.exp} seed {seeds}: nothing evaluated under this protocol yet, so no videos")
     return _bad_runs(bad)
 
 

@@ -879,3 +879,24 @@ def test_an_experiment_named_twice_in_exps_is_compared_once(tmp_path):
     rows = pq.read_table(tmp_path / "compare" / "by-steps.parquet").to_pylist()
     keys = [(r["budget"], r["experiment"]) for r in rows]
     assert len(keys) == len(set(keys)) == 4
+
+
+@pytest.mark.unit
+def test_videos_skip_a_seed_not_yet_evaluated_and_refuse_cartpole(tmp_path, capsys):
+    from analysis.__main__ import main
+    from jobs.catalogue import load_experiment
+    from tests.helpers import untrained_run
+
+    runs, res = tmp_path / "runs", tmp_path / "res"
+    for seed in (0, 1):
+        untrained_run(runs, small_spec("smoke-ram", seed=seed), (1000,))
+    protocol = ["--episodes", "2", "--max-episode-steps", "200", "--runs", str(runs), "--results", str(res)]
+    assert main(["evaluate", "--exp", "smoke-ram", "--seed", "1", *protocol]) == 0
+    capsys.readouterr()
+    assert main(["videos", "--exp", "smoke-ram", *protocol]) == 0  # seed 0 is queued: not a stop
+    out = capsys.readouterr().out
+    assert "note: smoke-ram seed 0: nothing evaluated" in out and "seed-1" in out
+    assert not list((res / "videos").rglob("seed-0/*")) and list((res / "videos").rglob("seed-1/*.mp4"))
+    untrained_run(runs, load_experiment("cartpole", 0), (1000,))
+    assert main(["videos", "--exp", "cartpole", *protocol]) == 2
+    assert "CartPole has no screen to record" in capsys.readouterr().err
