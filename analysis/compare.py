@@ -292,12 +292,18 @@ def against_literature(summary: pa.Table, experiments: list[str]) -> pa.Table:
         by_step: dict[int, list[float]] = {}
         for r in exp_rows:
             by_step.setdefault(r["checkpoint_step"], []).append(r["reward_mean"])
-        means = {s: float(np.mean(v)) for s, v in by_step.items()}
+        # the steps every seed was evaluated at: a mean over the seeds that went further alone
+        # would stand for the experiment unlabelled (where no step has them all, each is labelled)
+        n_seeds = len({r["seed"] for r in exp_rows})
+        whole = {s: v for s, v in by_step.items() if len(v) == n_seeds} or by_step
+        means = {s: float(np.mean(v)) for s, v in whole.items()}
         final = max(means)
         best = max(means, key=lambda s: means[s])
+        of = {s: "" if len(v) == n_seeds else f", {len(v)} of {n_seeds} seeds" for s, v in whole.items()}
+
         out.append(
             {
-                "agent": f"{exp} (final, step {final})",
+                "agent": f"{exp} (final, step {final}{of[final]})",
                 "score": means[final],
                 "human_normalized": human_normalized(means[final], game),
                 "note": "final checkpoint",
@@ -305,7 +311,7 @@ def against_literature(summary: pa.Table, experiments: list[str]) -> pa.Table:
         )
         out.append(
             {
-                "agent": f"{exp} (best, step {best})",
+                "agent": f"{exp} (best, step {best}{of[best]})",
                 "score": means[best],
                 "human_normalized": human_normalized(means[best], game),
                 "note": "best checkpoint, selected after the fact",

@@ -900,3 +900,21 @@ def test_videos_skip_a_seed_not_yet_evaluated_and_refuse_cartpole(tmp_path, caps
     untrained_run(runs, load_experiment("cartpole", 0), (1000,))
     assert main(["videos", "--exp", "cartpole", *protocol]) == 2
     assert "CartPole has no screen to record" in capsys.readouterr().err
+
+
+@pytest.mark.unit
+def test_the_literature_rows_stand_at_the_steps_every_seed_reached():
+    """Seed 1 stopped at 100: seed 0's 200 alone was the experiment's "final" and "best"."""
+    from analysis.compare import against_literature
+
+    rows = [
+        {"experiment": "y", "seed": 0, "checkpoint_step": 100, "reward_mean": 10.0, "game": "breakout"},
+        {"experiment": "y", "seed": 0, "checkpoint_step": 200, "reward_mean": 50.0, "game": "breakout"},
+        {"experiment": "y", "seed": 1, "checkpoint_step": 100, "reward_mean": 2.0, "game": "breakout"},
+    ]
+    table = against_literature(pa.Table.from_pylist(rows), ["y"]).to_pylist()
+    ours = [(r["agent"], r["score"]) for r in table if r["agent"].startswith("y ")]
+    assert ours == [("y (final, step 100)", 6.0), ("y (best, step 100)", 6.0)]
+    alone = [{**r, "checkpoint_step": 300} if r["seed"] == 1 else r for r in rows]  # no step of both
+    labels = [r["agent"] for r in against_literature(pa.Table.from_pylist(alone), ["y"]).to_pylist()]
+    assert "y (final, step 300, 1 of 2 seeds)" in labels and "y (best, step 200, 1 of 2 seeds)" in labels
