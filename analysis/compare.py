@@ -535,10 +535,16 @@ def compare(
             for budget, exp, picks in seed_scores(summary, experiments, by)
             if budget == at
         }
+        # this compare's profile of these experiments is at ``at`` alone: one at an older budget
+        # would be shown beside it as current
+        current = plots.profile_name(list(scores), by, at)
+        for old in plots_dir.glob(plots.profile_name(list(scores), by, None)):
+            if old.name != current:
+                old.unlink(missing_ok=True)
         if one_game:  # one threshold axis of raw points: across games, the profile over games
             plots.performance_profile_plot(scores, by, at, plots_dir)
         else:
-            (plots_dir / plots.profile_name(list(scores), by, at)).unlink(missing_ok=True)
+            (plots_dir / current).unlink(missing_ok=True)
         there = [r for r in improved.to_pylist() if r["budget_by"] == by and r["budget"] == at]
         paired = [e for e in experiments if any(e in (r["experiment_x"], r["experiment_y"]) for r in there)]
         if len(experiments) >= 2:

@@ -165,8 +165,9 @@ def aggregate_curves(
     return path
 
 
-def profile_name(experiments: list[str], by: str, budget: float) -> str:
-    label = f"{budget:.2f}" if by == "hours" else f"{int(budget)}"
+def profile_name(experiments: list[str], by: str, budget: float | None) -> str:
+    """The profile plot's file name at ``budget`` (None: a glob of it at every budget)."""
+    label = "*" if budget is None else f"{budget:.2f}" if by == "hours" else f"{int(budget)}"
     return f"profile-{_exps_name(experiments)}-at-{label}-{by}.png"
 
 

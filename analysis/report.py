@@ -803,12 +803,30 @@ def _across_section(
     plots = results_root / "plots"
     names = sorted(p.name for p in plots.glob("*.png")) if plots.is_dir() else []
     others = [f"plots/{n}" for n in names if not n.startswith(("learning-curve-", "q-values-", "."))]
-    others = [p for p in others if p not in (skip or set())]
+    others = [p for p in others if p not in (skip or set()) and _of_the_page(Path(p).name, experiments)]
     if others:
         out.append("<h4>Comparison plots</h4>")
         out.append(_gallery(others))
     out.append("</section>")
     return "\n".join(out)
+
+
+_PLOT_NAME = re.compile(  # compare's plots: their experiments, as the file name lists them
+    r"(?:compare|aggregate)-(?P<a>.+)-by-[a-z]+\.png|profile-(?P<b>.+)-at-[0-9.]+-[a-z]+\.png"
+)
+
+
+def _of_the_page(name: str, experiments: list[str]) -> bool:
+    """Whether a comparison plot is of the page's experiments, as its name says them (``a-vs-b``):
+    one of another set is an older compare's, not this page's. A name that lists them by a
+    digest (``7-experiments-<hex>``) cannot say: it is shown."""
+    found = _PLOT_NAME.fullmatch(name)
+    if found is None:  # not one of them (the profile over games: its own section)
+        return True
+    listed = found["a"] or found["b"]
+    if re.fullmatch(r"[0-9]+-experiments-[0-9a-f]{10}", listed):
+        return True
+    return set(listed.split("-vs-")) <= set(experiments)
 
 
 # ----------------------------------------------------------------------------- across games

@@ -918,3 +918,23 @@ def test_the_literature_rows_stand_at_the_steps_every_seed_reached():
     alone = [{**r, "checkpoint_step": 300} if r["seed"] == 1 else r for r in rows]  # no step of both
     labels = [r["agent"] for r in against_literature(pa.Table.from_pylist(alone), ["y"]).to_pylist()]
     assert "y (final, step 300, 1 of 2 seeds)" in labels and "y (best, step 200, 1 of 2 seeds)" in labels
+
+
+@pytest.mark.unit
+def test_the_page_shows_only_its_experiments_plots_and_one_profile_per_compare(tmp_path):
+    from analysis import report
+    from analysis.__main__ import main
+
+    for exp in ("a", "b", "c"):
+        for seed in (0, 1):
+            _hand_summary(tmp_path, exp, seed, [1000, 2000], PROTOCOL.protocol_id)
+    argv = ["compare", "--results", str(tmp_path), "--by", "steps", "--episodes", str(PROTOCOL.episodes)]
+    argv += ["--max-episode-steps", "3000"]
+    assert main([*argv, "--exps", "a c"]) == 0  # an earlier compare, of another set
+    assert main([*argv, "--exps", "a b", "--profile-at", "1000"]) == 0
+    assert main([*argv, "--exps", "a b"]) == 0  # its profile now at 2000: the one at 1000 is gone
+    profiles = sorted(p.name for p in (tmp_path / "plots").glob("profile-a-vs-b-*"))
+    assert profiles == ["profile-a-vs-b-at-2000-steps.png"]
+    html = report.write_report(tmp_path, None, ["a", "b"]).read_text()
+    assert "compare-a-vs-b-by-steps.png" in html and "profile-a-vs-b-at-2000-steps.png" in html
+    assert "a-vs-c" not in html  # another set's plots are not this page's
