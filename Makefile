@@ -122,7 +122,8 @@ REPORT_RUNS = $(if $(and $(filter file,$(origin RUNS)),$(if $(wildcard $(RUNS)),
 
 report: venv
 	@$(PY) -m analysis report --results "$$RESULTS" --runs "$(REPORT_RUNS)" --exps "$$EXPS" --sweep "$$SWEEP" \
-		--pairs "$$PAIRS"
+		--pairs "$$PAIRS" --stat "$$STAT" --episodes "$$EPISODES" \
+		$(if $(MAX_EPISODE_STEPS),--max-episode-steps "$$MAX_EPISODE_STEPS")
 
 bench: venv
 	$(PY) -m bench

@@ -480,11 +480,20 @@ def _refresh_compare(results: Path, args: argparse.Namespace) -> None:
 
     protocol = _protocol(args)
     summary = tables.read(results, "summary", protocol.protocol_id)
-    if not summary.num_rows:
-        return
-    present = set(summary["experiment"].to_pylist())
-    wanted = args.exps.split() or sorted(present)
+    every = tables.read(results, "summary")  # under any protocol: what a refresh may leave out
+    known = sorted(set(every["experiment"].to_pylist())) if every.num_rows else []
+    present = set(summary["experiment"].to_pylist()) if summary.num_rows else set()
+    wanted = list(dict.fromkeys(args.exps.split())) or known
     experiments = [e for e in wanted if e in present]
+    others = [e for e in wanted if e in known and e not in present]
+    if others:  # evaluated under another protocol: not compared under this one, and said so
+        asked = f"EPISODES={protocol.episodes} MAX_EPISODE_STEPS={protocol.max_episode_steps}"
+        print(
+            f"warning: {', '.join(others)} {'has' if len(others) == 1 else 'have'} no rows under {asked}, "
+            f"so the compare tables leave {'it' if len(others) == 1 else 'them'} out"
+            f"{_protocols_there(results, others)}: give EPISODES= and MAX_EPISODE_STEPS=",
+            file=sys.stderr,
+        )
     if not experiments:
         return
     pairs = _pairs(args.pairs, experiments) if args.pairs.strip() else _published_pairs(results, experiments)

@@ -938,3 +938,19 @@ def test_the_page_shows_only_its_experiments_plots_and_one_profile_per_compare(t
     html = report.write_report(tmp_path, None, ["a", "b"]).read_text()
     assert "compare-a-vs-b-by-steps.png" in html and "profile-a-vs-b-at-2000-steps.png" in html
     assert "a-vs-c" not in html  # another set's plots are not this page's
+
+
+@pytest.mark.unit
+def test_make_report_is_told_the_protocol_and_names_experiments_of_another(tmp_path, capsys):
+    from analysis.__main__ import main
+
+    other = Protocol(episodes=4, max_episode_steps=3_000)
+    for seed in (0, 1):
+        _hand_summary(tmp_path, "a", seed, [1000, 2000], PROTOCOL.protocol_id)
+        _hand_summary(tmp_path, "b", seed, [1000, 2000], other.protocol_id)
+    mine = ["--episodes", str(PROTOCOL.episodes), "--max-episode-steps", "3000"]
+    assert main(["report", "--results", str(tmp_path), *mine]) == 0
+    err = capsys.readouterr().err
+    assert f"warning: b has no rows under EPISODES={PROTOCOL.episodes} MAX_EPISODE_STEPS=3000" in err, err
+    rows = pq.read_table(tmp_path / "compare" / "by-steps.parquet").to_pylist()
+    assert {r["experiment"] for r in rows} == {"a"}  # a, under the protocol asked for
