@@ -185,15 +185,6 @@ def publish_run(planned: _Planned, results: Path, build: Path, protocol: Protoco
     for src in summaries:
         dest = tables.partition_dir(build, "summary", spec.name, spec.seed) / src.name
         _copy_table(src, dest, "summary", lambda: spec, out)
-    episodes = _evaluated(results, "episodes", spec, protocol)
-    size = sum(p.stat().st_size for p in episodes)
-    if size <= EPISODES_MAX_BYTES:
-        for src in episodes:
-            dest = tables.partition_dir(build, "episodes", spec.name, spec.seed) / src.name
-            _copy_table(src, dest, "episodes", lambda: spec, out)
-    else:
-        out.notes.append(f"{spec.name} seed {spec.seed}: episodes ({size / 2**20:.1f} MiB) left out")
-
     # the newest and the best evaluated checkpoints that still hold the measured weights
     held = {
         r["checkpoint_step"]: c
@@ -211,6 +202,7 @@ def publish_run(planned: _Planned, results: Path, build: Path, protocol: Protoco
         key=lambda r: (r["reward_mean"], r["checkpoint_step"]),
     )
     best = best_row["checkpoint_step"]
+    _publish_episodes(results, build, spec, protocol, {newest, best}, out)
 
     if record["complete"] and newest != record["newest_checkpoint_step"]:  # changed since it was read
         raise LookupError(
@@ -231,6 +223,28 @@ def publish_run(planned: _Planned, results: Path, build: Path, protocol: Protoco
         out.files.append(render_episode(spec, protocol, row, build / "videos" / name))
         weights = ck.load_torch(held[best], "model")
         out.files.append(q_values_for_checkpoint(results, spec, best, protocol, weights, build / "plots"))
+
+
+def _publish_episodes(
+    results: Path, build: Path, spec: ExperimentSpec, protocol: Protocol, kept: set[int], out: Published
+) -> None:
+    """The run's episode rows: all of them up to ``EPISODES_MAX_BYTES``; above it those of the
+    ``kept`` checkpoints alone (the exported weights', the video's: they re-evaluate and replay
+    from the publication itself), the others named as left out."""
+    episodes = _evaluated(results, "episodes", spec, protocol)
+    size = sum(p.stat().st_size for p in episodes)
+    names = {tables.file_name(step, protocol.protocol_id) for step in kept}
+    chosen = episodes if size <= EPISODES_MAX_BYTES else [p for p in episodes if p.name in names]
+    for src in chosen:
+        dest = tables.partition_dir(build, "episodes", spec.name, spec.seed) / src.name
+        _copy_table(src, dest, "episodes", lambda: spec, out)
+    if len(chosen) < len(episodes):
+        steps = ", ".join(f"{s:,}" for s in sorted(kept))
+        out.notes.append(
+            f"{spec.name} seed {spec.seed}: episodes ({size / 2**20:.1f} MiB, over the "
+            f"{EPISODES_MAX_BYTES // 2**20} MiB a run may add) of steps {steps} kept, "
+            f"{len(episodes) - len(chosen)} other checkpoints' left out (their summary rows are kept)"
+        )
 
 
 def publish(

@@ -954,3 +954,20 @@ def test_make_report_is_told_the_protocol_and_names_experiments_of_another(tmp_p
     assert f"warning: b has no rows under EPISODES={PROTOCOL.episodes} MAX_EPISODE_STEPS=3000" in err, err
     rows = pq.read_table(tmp_path / "compare" / "by-steps.parquet").to_pylist()
     assert {r["experiment"] for r in rows} == {"a"}  # a, under the protocol asked for
+
+
+def test_over_the_episodes_cap_a_publication_keeps_the_episodes_of_its_weights(runs, tmp_path, monkeypatch):
+    """Above the cap a run's episodes went wholly: now those of the exported newest weights and
+    of the best checkpoint (its video) stay, and the note says what was left out."""
+    import analysis.publish as publish_module
+
+    results, out = tmp_path / "results", tmp_path / "published"
+    analyze(runs, results, "smoke-ram", None, PROTOCOL)
+    monkeypatch.setattr(publish_module, "EPISODES_MAX_BYTES", 1)
+    done = publish(runs, results, ["smoke-ram"], out, PROTOCOL)
+    kept = set(tables.read(out, "episodes")["checkpoint_step"].to_pylist())
+    summary = tables.read(out, "summary").to_pylist()
+    best = max(summary, key=lambda r: (r["reward_mean"], r["checkpoint_step"]))["checkpoint_step"]
+    assert kept == {3000, best} and len(summary) == 3
+    (note,) = [n for n in done.notes if "episodes" in n]
+    assert "kept" in note and f"{3 - len(kept)} other checkpoints' left out" in note
