@@ -117,8 +117,9 @@ publish: venv
 		--partial "$$PARTIAL" --keep "$$KEEP" --drop "$$DROP" --pairs "$$PAIRS" \
 		--episodes "$$EPISODES" $(if $(MAX_EPISODE_STEPS),--max-episode-steps "$$MAX_EPISODE_STEPS")
 
-# RUNS left at its default and absent (a fresh clone, a copied RESULTS): a report without run status
-REPORT_RUNS = $(if $(and $(filter file,$(origin RUNS)),$(if $(wildcard $(RUNS)),,absent)),,$$RUNS)
+# RUNS left at its default: none where it is absent (a fresh clone, a copied RESULTS), and none for
+# a publication (RESULTS=results/published), whose page shows its own runs/, never this checkout's
+REPORT_RUNS = $(if $(and $(filter file,$(origin RUNS)),$(or $(if $(wildcard $(RUNS)),,absent),$(wildcard $(RESULTS)/.publication.json))),,$$RUNS)
 
 report: venv
 	@$(PY) -m analysis report --results "$$RESULTS" --runs "$(REPORT_RUNS)" --exps "$$EXPS" --sweep "$$SWEEP" \

@@ -542,3 +542,25 @@ def test_the_open_budget_table_is_steps_across_games_and_lives_for_one_game(game
     assert both[0] == ("<h4>", "steps") and ("<summary>", "lives") in both
     one = budget_headings([AGENT_GAMES["breakout"]])
     assert one[0] == ("<h4>", "lives") and ("<summary>", "steps") in one
+
+
+@pytest.mark.unit
+def test_make_report_of_a_publication_never_takes_this_checkouts_runs(tmp_path):
+    """With ./runs present, make report RESULTS=<a publication> showed the live runs' status on
+    the publication's page; its own runs/ are what it stands for. RUNS given: taken as given."""
+    import subprocess
+
+    shutil.copy(ROOT / "Makefile", tmp_path / "Makefile")
+    (tmp_path / "pyproject.toml").write_text("")  # what the venv rule depends on (make -n)
+    (tmp_path / "runs").mkdir()
+    (tmp_path / "pub").mkdir()
+    (tmp_path / "pub" / report.PUBLICATION_MARKER).write_text("{}")
+
+    def runs_passed(*given: str) -> str:
+        out = subprocess.run(["make", "-n", "report", *given], cwd=tmp_path, capture_output=True, text=True)
+        (line,) = [ln for ln in out.stdout.splitlines() if "analysis report" in ln]
+        return re.search(r'--runs "([^"]*)"', line)[1]
+
+    assert runs_passed() == "$RUNS"  # results/: the checkout's own runs
+    assert runs_passed("RESULTS=pub") == ""  # a publication: its own runs/
+    assert runs_passed("RESULTS=pub", "RUNS=runs") == "$RUNS"
