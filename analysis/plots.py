@@ -72,6 +72,7 @@ def _curve(summary: pa.Table, experiment: str, column: str) -> dict[str, np.ndar
         "max": pick("reward_max", np.max),
         "lo": pick("reward_mean_ci_low", np.mean),
         "hi": pick("reward_mean_ci_high", np.mean),
+        "seeds": np.array([len(by_x[x]) for x in xs]),
     }
 
 
@@ -83,7 +84,9 @@ def learning_curves(summary: pa.Table, experiment: str, out_dir: Path) -> list[P
         c = _curve(summary, experiment, column)
         fig, ax = plt.subplots(figsize=(8, 4.5))
         ax.fill_between(c["x"], c["min"], c["max"], alpha=0.15, label="min-max over episodes")
-        ax.fill_between(c["x"], c["lo"], c["hi"], alpha=0.35, label="95% CI of the mean")
+        # one seed at a point: its mean's bootstrap CI; several: their CIs' bounds averaged, no CI
+        band = "95% CI of the mean" if c["seeds"].max(initial=1) == 1 else "seeds' 95% CIs, averaged"
+        ax.fill_between(c["x"], c["lo"], c["hi"], alpha=0.35, label=band)
         ax.plot(c["x"], c["mean"], marker="o", label="mean")
         _reference_lines(ax, float(c["max"].max()), games_of(summary, [experiment]))
         ax.set(
