@@ -1271,6 +1271,7 @@ def cmd_search(args) -> int:
     # the polls decide as a trial's evaluation does: what a user cancels while this waits
     # stays cancelled (this make search resumed only what was cancelled before it)
     backend = Runs(runs_root, automatic=True)
+    stalled = 0
     while not finished(folder, cfg):
         time.sleep(POLL_S)
         if (folder / CANCELLED_MARK).exists():
@@ -1281,6 +1282,13 @@ def cmd_search(args) -> int:
             )
             return 1
         decide(folder, backend)
+        # nothing left that would decide it (a trial's run cancelled by hand, a kill): waiting
+        # would never end; seen twice, a poll apart, so a job between two states is not taken for it
+        what = _next(folder, cfg, all_trials(folder), backend)
+        stalled = stalled + 1 if what.startswith("stalled") else 0
+        if stalled == 2:
+            print(f"search {cfg.search} {what}", file=sys.stderr)
+            return 1
     print("\n".join(status_lines(runs_root, cfg.search, backend)))
     failed = [t["number"] for t in all_trials(folder) if t["state"] == "failed"]
     if failed:

@@ -810,3 +810,21 @@ def test_the_median_pruners_reason_names_the_best_score_it_judged(tmp_path):
     cfg = _search(tmp_path, pruner="median")[1]
     reason = s._reason(cfg, False, 1, 100.0, best=300.0)
     assert "with 100 (its best so far 300)" in reason and "best score so far is below the median" in reason
+
+
+@pytest.mark.unit
+def test_make_search_wait_ends_when_nothing_left_would_decide_the_search(tmp_path, monkeypatch, capsys):
+    """A trial's run cancelled by hand (make cancel EXP=<trial>) or killed: no evaluation will
+    end and decide, so WAIT=1 says the search is stalled and ends (it waited for good)."""
+
+    class Idle(Scores):  # trained to its rung, never scored, nothing of it alive
+        def alive(self, cfg, trial):
+            return False
+
+    backend = Idle()
+    monkeypatch.setattr(s, "Runs", lambda runs_root, automatic=False: backend)
+    monkeypatch.setattr(s, "POLL_S", 0.0)
+    assert main([*_args(tmp_path, trials="2"), "--wait"]) == 1
+    err = capsys.readouterr().err
+    said = "search cartpole.search-lr stalled: nothing runs that would decide it (trials waiting: 0)"
+    assert said in err, err
