@@ -76,7 +76,16 @@ def load_experiment(
         data["seed"] = seed
     if variant is not None:
         data["name"] = variant
-    return validate(data)
+    spec = validate(data)
+    # asked of what a user submits, not of every spec.json read back: a run folder of older code
+    # with another budget stays readable (analysed, listed), only submitting it again is refused
+    budget, n = spec.resources.budget_steps, spec.env.num_envs
+    if budget is not None and budget % n:
+        raise SpecError(
+            f"invalid spec:\n  resources.budget_steps ({budget}) must be a multiple of env.num_envs ({n}): "
+            f"the games step together, so only every {n}th agent step ends a step of all of them"
+        )
+    return spec
 
 
 @functools.lru_cache(maxsize=64)

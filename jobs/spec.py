@@ -171,14 +171,10 @@ class ExperimentSpec(TrainingSpec):
                 f"replay.capacity ({r.capacity}) needs {replay_gib:.1f} GiB, more than resources.mem_gb "
                 f"({res.mem_gb} GiB) leaves room for: raise resources.mem_gb or lower replay.capacity"
             )
-        n = self.env.num_envs
-        for name, step in (
-            ("fault.crash_at_step", self.fault.crash_at_step),
-            ("resources.budget_steps", res.budget_steps),
-        ):
-            if step is not None and step % n:
-                raise ValueError(
-                    f"{name} ({step}) must be a multiple of env.num_envs ({n}): the games step "
-                    f"together, so only every {n}th agent step ends a step of all of them"
-                )
+        crash, n = self.fault.crash_at_step, self.env.num_envs
+        if crash is not None and crash % n:
+            raise ValueError(
+                f"fault.crash_at_step ({crash}) must be a multiple of env.num_envs ({n}): the games "
+                f"step together, so only every {n}th agent step ends a step of all of them"
+            )
         return self

@@ -341,3 +341,14 @@ def test_an_inline_table_override_merges_and_a_table_beside_a_key_inside_it_is_r
         assert "overlaps" in out.stderr and "'agent'" in out.stderr, out.stderr
         assert "TOML refuses" in out.stderr, out.stderr
         assert not (tmp_path / "runs").exists() and not (tmp_path / "results").exists()
+
+
+def test_a_run_folders_spec_with_a_budget_off_the_games_step_still_reads():
+    """The budget rule is asked of what a user submits: a spec.json of older code with such a
+    budget is still read (analysed, listed), only submitting it again is refused."""
+    from jobs.spec import ExperimentSpec
+
+    ok = load_experiment("smoke-ram", overrides=["env.num_envs=4", "resources.budget_steps=1000"])
+    old = json.loads(ok.to_json())
+    old["resources"]["budget_steps"] = 1001
+    assert ExperimentSpec.model_validate(old).resources.budget_steps == 1001
