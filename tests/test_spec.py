@@ -343,6 +343,7 @@ def test_an_inline_table_override_merges_and_a_table_beside_a_key_inside_it_is_r
         assert not (tmp_path / "runs").exists() and not (tmp_path / "results").exists()
 
 
+@pytest.mark.unit
 def test_a_run_folders_spec_with_a_budget_off_the_games_step_still_reads():
     """The budget rule is asked of what a user submits: a spec.json of older code with such a
     budget is still read (analysed, listed), only submitting it again is refused."""
