@@ -166,15 +166,22 @@ def analyze(
 def _interrupted_line(
     experiment: str, report: AnalyzeReport, run: RunFolder, waiting: list[int], not_reached: list[RunFolder]
 ) -> str:
-    left = [f"seed {run.seed} at steps {', '.join(f'{s:,}' for s in waiting)}"] if waiting else []
+    if waiting and waiting[0] == _VERIFYING:  # stopped while it verified the seed's checkpoints
+        left = [f"seed {run.seed}, whose checkpoints were being verified"]
+    else:
+        left = [f"seed {run.seed} at steps {', '.join(f'{s:,}' for s in waiting)}"] if waiting else []
     if not_reached:
-        left.append(f"seeds {', '.join(str(r.seed) for r in not_reached)} not looked at")
+        seeds = ", ".join(str(r.seed) for r in not_reached)
+        left.append(f"seed{'s' if len(not_reached) > 1 else ''} {seeds} not looked at")
     return (
         f"interrupted: {experiment}: {report.evaluated} checkpoint{'' if report.evaluated == 1 else 's'} "
         "evaluated and written "
         f"({report.episodes} episodes); still waiting: {'; '.join(left) or 'nothing'} "
         "(make analyze again evaluates them; no half-written table is kept)"
     )
+
+
+_VERIFYING = -1  # in ``waiting``: the run's checkpoints are being verified (hashed)
 
 
 def _analyze_run(
@@ -189,13 +196,15 @@ def _analyze_run(
     slot: Callable[[int], contextlib.AbstractContextManager[int | None]] | None,
     waiting: list[int],
 ) -> None:
-    """One run's checkpoints into ``report``; ``waiting`` holds the steps not evaluated yet."""
-    waiting.clear()
+    """One run's checkpoints into ``report``; ``waiting`` holds the steps not evaluated yet
+    (``_VERIFYING`` while the checkpoints are verified: which wait is not known yet)."""
+    waiting[:] = [_VERIFYING]
     try:
         spec = spec_of(run)
     except UnreadableSpec as e:  # the other runs are analysed; the caller names this one
         log.error("not analysed: %s", e)
         report.bad_runs.append(str(e))
+        waiting.clear()
         return
     todo = []
     for d in sorted(ck.committed_dirs(run.checkpoints), key=lambda p: p.name):
@@ -218,7 +227,7 @@ def _analyze_run(
             report.skipped_done += 1
             continue
         todo.append((c, summary_path, episodes_path))
-    waiting.extend(c.step for c, _, _ in todo)
+    waiting[:] = [c.step for c, _, _ in todo]
     for n, (c, summary_path, episodes_path) in enumerate(todo, start=1):
         keys = checkpoint_keys(spec, c, protocol)
         if not episodes_path.exists():

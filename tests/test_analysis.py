@@ -795,11 +795,19 @@ def test_ctrl_c_during_analyze_is_one_line_naming_what_was_evaluated_and_what_wa
     err = capsys.readouterr().err
     assert "Traceback" not in err and "KeyboardInterrupt" not in err
     assert "interrupted: smoke-ram: 1 checkpoint evaluated and written (2 episodes)" in err
-    assert "still waiting: seed 0 at steps 2,000, 3,000; seeds 1 not looked at" in err
+    assert "still waiting: seed 0 at steps 2,000, 3,000; seed 1 not looked at" in err
     done = tables.read(tmp_path / "res", "summary")
     assert (done["seed"].to_pylist(), done["checkpoint_step"].to_pylist()) == ([0], [1000])
     assert not list((tmp_path / "res").rglob(".tmp-*"))  # nothing half-written
     monkeypatch.undo()
+    # a Ctrl-C while a seed's checkpoints are verified (hashed: the long part with a replay)
+    real_evaluable = analyze_module.evaluable
+    monkeypatch.setattr(analyze_module, "evaluable", lambda *a: (_ for _ in ()).throw(KeyboardInterrupt))
+    assert main(argv) == 130
+    assert "still waiting: seed 0, whose checkpoints were being verified; seed 1 not looked at" in (
+        capsys.readouterr().err
+    )
+    monkeypatch.setattr(analyze_module, "evaluable", real_evaluable)
     assert main(argv) == 0  # the next analyze evaluates exactly what waited
     assert tables.read(tmp_path / "res", "summary").num_rows == 6
 
