@@ -144,10 +144,10 @@ def group_agents(
 
 def _apart(exp: str, game: str, members: dict[str, dict[str, str]]) -> str:
     """The agent name of an experiment kept apart: its own, or where an agent has that name
-    already (the sweep it is named like), its own with its game."""
+    already (the sweep it is named like), its own marked apart (never another experiment's)."""
     name, n = exp, 1
     while name in members:
-        name, n = (f"{exp}.{game}" if n == 1 else f"{exp}.{game}-{n}"), n + 1
+        name, n = f"{exp} ({game}, apart{'' if n == 1 else f' {n}'})", n + 1
     return name
 
 

@@ -72,7 +72,7 @@ def _curve(summary: pa.Table, experiment: str, column: str) -> dict[str, np.ndar
         "max": pick("reward_max", np.max),
         "lo": pick("reward_mean_ci_low", np.mean),
         "hi": pick("reward_mean_ci_high", np.mean),
-        "seeds": np.array([len(by_x[x]) for x in xs]),
+        "seeds": np.array([len({r["seed"] for r in by_x[x]}) for x in xs]),
     }
 
 

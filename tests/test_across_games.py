@@ -331,7 +331,7 @@ def test_the_agents_do_not_depend_on_the_order_the_experiments_are_given_in():
     summary = pa.Table.from_pylist([{"experiment": e, "game": g} for e, g in game.items()])
     cells, other = {"agent": {"lr": 1e-4}, "env": {}}, {"agent": {"lr": 1e-3}, "env": {}}
     science = {"a.pong": cells, "a.freeway": cells, "a": other}
-    expected = {"a": {"pong": "a.pong", "freeway": "a.freeway"}, "a.breakout": {"breakout": "a"}}
+    expected = {"a": {"pong": "a.pong", "freeway": "a.freeway"}, "a (breakout, apart)": {"breakout": "a"}}
     for order in (["a.pong", "a.freeway", "a"], ["a", "a.pong", "a.freeway"], ["a.freeway", "a", "a.pong"]):
         agents = ag.group_agents(summary, order, science)
         assert agents.members == expected and agents.multi_game() == ["a"], order
