@@ -272,6 +272,7 @@ def _evaluate_pending(
         report = analyze(runs_root, results, run.experiment, run.seed, protocol, slot=slot)
         total.evaluated += report.evaluated
         total.episodes += report.episodes
+        total.unevaluable.update(report.unevaluable)
     total.skipped_bad = len(total.unevaluable)
     return total
 
