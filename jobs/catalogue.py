@@ -17,7 +17,7 @@ from typing import Any
 from pydantic import BaseModel, ValidationError
 
 from dqn_core.spec import shown as _shown
-from jobs.spec import NAME_MAX_CHARS, NAME_PATTERN, ExperimentSpec
+from jobs.spec import NAME_MAX_CHARS, NAME_PATTERN, ExperimentSpec, off_the_games_step
 
 EXPERIMENTS_DIR = Path(__file__).parent / "experiments"
 
@@ -79,12 +79,9 @@ def load_experiment(
     spec = validate(data)
     # asked of what a user submits, not of every spec.json read back: a run folder of older code
     # with another budget stays readable (analysed, listed), only submitting it again is refused
-    budget, n = spec.resources.budget_steps, spec.env.num_envs
-    if budget is not None and budget % n:
-        raise SpecError(
-            f"invalid spec:\n  resources.budget_steps ({budget}) must be a multiple of env.num_envs ({n}): "
-            f"the games step together, so only every {n}th agent step ends a step of all of them"
-        )
+    off = off_the_games_step("resources.budget_steps", spec.resources.budget_steps, spec.env.num_envs)
+    if off:
+        raise SpecError(f"invalid spec:\n  {off}")
     return spec
 
 

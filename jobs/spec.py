@@ -103,6 +103,16 @@ class ResourcesSpec(Frozen):
         return value
 
 
+def off_the_games_step(name: str, step: int | None, num_envs: int) -> str | None:
+    """Why ``step`` (of field ``name``) cannot be stopped at with ``num_envs`` games, or None."""
+    if step is None or step % num_envs == 0:
+        return None
+    return (
+        f"{name} ({step}) must be a multiple of env.num_envs ({num_envs}): the games step "
+        f"together, so only every {num_envs}th agent step ends a step of all of them"
+    )
+
+
 class FaultSpec(Frozen):
     """Injected faults, to prove recovery (tests and drills); off by default."""
 
@@ -171,10 +181,7 @@ class ExperimentSpec(TrainingSpec):
                 f"replay.capacity ({r.capacity}) needs {replay_gib:.1f} GiB, more than resources.mem_gb "
                 f"({res.mem_gb} GiB) leaves room for: raise resources.mem_gb or lower replay.capacity"
             )
-        crash, n = self.fault.crash_at_step, self.env.num_envs
-        if crash is not None and crash % n:
-            raise ValueError(
-                f"fault.crash_at_step ({crash}) must be a multiple of env.num_envs ({n}): the games "
-                f"step together, so only every {n}th agent step ends a step of all of them"
-            )
+        off = off_the_games_step("fault.crash_at_step", self.fault.crash_at_step, self.env.num_envs)
+        if off:
+            raise ValueError(off)
         return self
