@@ -556,8 +556,16 @@ def test_make_report_of_a_publication_never_takes_this_checkouts_runs(tmp_path):
     (tmp_path / "pub").mkdir()
     (tmp_path / "pub" / report.PUBLICATION_MARKER).write_text("{}")
 
+    # as a user's shell runs it: under make test the Makefile's exported variables (RUNS among
+    # them) are in the environment, where their origin is no longer the Makefile's default
+    makefile = (ROOT / "Makefile").read_text().splitlines()
+    exported = {w for line in makefile if line.startswith("export ") for w in line.split()[1:]}
+    env = {k: v for k, v in os.environ.items() if k not in exported and not k.startswith(("MAKE", "MFLAGS"))}
+
     def runs_passed(*given: str) -> str:
-        out = subprocess.run(["make", "-n", "report", *given], cwd=tmp_path, capture_output=True, text=True)
+        out = subprocess.run(
+            ["make", "-n", "report", *given], cwd=tmp_path, capture_output=True, text=True, env=env
+        )
         (line,) = [ln for ln in out.stdout.splitlines() if "analysis report" in ln]
         return re.search(r'--runs "([^"]*)"', line)[1]
 
