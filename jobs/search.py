@@ -538,7 +538,7 @@ def decision_path(folder: Path, number: int, rung_index: int) -> Path:
 def decide_lock(folder: Path) -> Iterator[None]:
     """``RUNS/<search>/.decide.lock``: one decision at a time for the whole search."""
     folder.mkdir(parents=True, exist_ok=True)
-    fd = os.open(folder / ".decide.lock", os.O_RDWR | os.O_CREAT, 0o644)
+    fd = _open_decide_lock(folder)
     try:
         fcntl.flock(fd, fcntl.LOCK_EX)
         yield
@@ -546,11 +546,15 @@ def decide_lock(folder: Path) -> Iterator[None]:
         os.close(fd)
 
 
+def _open_decide_lock(folder: Path) -> int:
+    return os.open(folder / ".decide.lock", os.O_RDWR | os.O_CREAT, 0o644)
+
+
 def wait_for_decision(folder: Path, say: Callable[[str], None] = print) -> None:
     """Return once no decision pass runs on the search in ``folder``: a cancel, once it has
     marked the search, waits for a pass already past its check of the mark, so that what that
     pass submits is on disk (run folders, ``sweep.json``) when the cancel lists the runs."""
-    fd = os.open(folder / ".decide.lock", os.O_RDWR | os.O_CREAT, 0o644)
+    fd = _open_decide_lock(folder)
     try:
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
