@@ -25,14 +25,10 @@ import pyarrow.parquet as pq
 from analysis import across_games as ag
 from analysis import science, stats, tables
 from analysis import scores as reference_scores
+from analysis.budgets import BUDGETS, UNITS
+from analysis.budgets import label as _budget_label
 from analysis.protocol import LITERATURE, human_normalized
 
-BUDGETS = {
-    "steps": ("checkpoint_step", 1.0),
-    "lives": ("training_lives", 1.0),
-    "hours": ("train_wall_s", 1 / 3600),
-}
-UNITS = {"steps": "agent steps", "lives": "training lives", "hours": "training hours"}
 STATS = tuple(stats.STATISTICS)  # iqm, mean: STAT picks which the markdown shows first
 
 MATCHED_SCHEMA = pa.schema(
@@ -346,10 +342,6 @@ def _literature_of(game: str) -> list[dict]:
         {"agent": f"{prefix}{name}", "score": v, "human_normalized": human_normalized(v, game), "note": note}
         for name, v, note in named
     ]
-
-
-def _budget_label(b: float, by: str) -> str:
-    return f"{b:.2f}" if by == "hours" else f"{int(b):,}"
 
 
 def _cell(r: dict, stat: str) -> str:

@@ -14,7 +14,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 import pyarrow as pa
 
-from analysis import stats
+from analysis import budgets, stats
 from analysis.protocol import HUMAN_SCORE, LITERATURE, RANDOM_SCORE
 from analysis.scores import reference
 
@@ -59,10 +59,19 @@ def games_of(summary: pa.Table, experiments: list[str]) -> set[str]:
 
 
 def _curve(summary: pa.Table, experiment: str, column: str) -> dict[str, np.ndarray]:
-    rows = sorted((r for r in summary.to_pylist() if r["experiment"] == experiment), key=lambda r: r[column])
+    """A point per value of ``column``, over the seeds there: each seed's newest checkpoint at
+    that value (two checkpoints share a lives count when no life was lost between them; the
+    seed counts once, as in compare's tables)."""
+    newest: dict[tuple[int, float], dict] = {}
+    for r in summary.to_pylist():
+        key = (r["seed"], r[column])
+        if r["experiment"] == experiment and (
+            key not in newest or r["checkpoint_step"] > newest[key]["checkpoint_step"]
+        ):
+            newest[key] = r
     by_x: dict[float, list[dict]] = {}
-    for r in rows:
-        by_x.setdefault(r[column], []).append(r)
+    for (_, x), r in newest.items():
+        by_x.setdefault(x, []).append(r)
     xs = np.array(sorted(by_x))
     pick = lambda key, f: np.array([f([r[key] for r in by_x[x]]) for x in xs])  # noqa: E731
     return {
@@ -118,9 +127,6 @@ def comparison_curves(summary: pa.Table, experiments: list[str], by: str, out_di
     return path
 
 
-BUDGET_LABELS = {"steps": "agent steps", "lives": "training lives", "hours": "training hours"}
-
-
 EXPS_NAME_MAX_CHARS = 160  # a file name holds 255 bytes; the rest is the kind and the budget
 
 
@@ -157,7 +163,7 @@ def aggregate_curves(
         top = max(top, float(np.nanmax(np.concatenate([y, hi]))))
     _reference_lines(ax, top, games)
     ax.set(
-        xlabel=BUDGET_LABELS[by],
+        xlabel=budgets.UNITS[by],
         ylabel="IQM over seeds of the mean reward",
         title="aggregate over seeds: IQM with 95% stratified bootstrap CI",
     )
@@ -170,8 +176,8 @@ def aggregate_curves(
 
 def profile_name(experiments: list[str], by: str, budget: float | None) -> str:
     """The profile plot's file name at ``budget`` (None: a glob of it at every budget)."""
-    label = "*" if budget is None else f"{budget:.2f}" if by == "hours" else f"{int(budget)}"
-    return f"profile-{_exps_name(experiments)}-at-{label}-{by}.png"
+    at = "*" if budget is None else budgets.label(budget, by, thousands="")
+    return f"profile-{_exps_name(experiments)}-at-{at}-{by}.png"
 
 
 Profile = tuple[str, np.ndarray, np.ndarray | None, np.ndarray | None]  # label, share, band low, high
@@ -205,11 +211,11 @@ def performance_profile_plot(
     profiles = [
         (f"{exp} ({_of_seeds(len(v))})", *stats.performance_profile(v, taus)) for exp, v in scores.items()
     ]
-    at = f"{budget:.2f}" if by == "hours" else f"{int(budget):,}"
+    at = budgets.label(budget, by)
     labels = {
         "x": "threshold tau (mean evaluation reward)",
         "y": "share of seeds scoring above tau",
-        "title": f"performance profile at {at} {BUDGET_LABELS[by]} (95% bootstrap band over seeds)",
+        "title": f"performance profile at {at} {budgets.UNITS[by]} (95% bootstrap band over seeds)",
     }
     return _profile_figure(taus, profiles, labels, out_dir / profile_name(list(scores), by, budget))
 

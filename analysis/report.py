@@ -34,6 +34,8 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from analysis import plots, tables
+from analysis.budgets import UNITS
+from analysis.budgets import label as _budget_text
 from analysis.compare import absent_note
 from analysis.publication import MARKER, TRAINING, TrainingRecord, read_record, why_partial
 from dqn_core.run_folder import RunFolder, find_runs
@@ -53,7 +55,6 @@ SHORT = {  # headers of the evaluated-checkpoints table (the column names stay i
     "reward_mean_ci_low": "CI low", "reward_mean_ci_high": "CI high", "reward_iqm": "IQM",
     "human_normalized_mean": "human-normalised",
 }  # fmt: skip
-UNITS = {"steps": "agent steps", "lives": "training lives", "hours": "training hours"}
 PUBLISHED_WEIGHTS = "published weights"
 # compare's tables across games (analysis.across_games): the "Across games" section shows them
 GAMES_TABLES = ("games", "aggregate", "agents-improvement")
@@ -439,11 +440,6 @@ def _left_out(table: pa.Table) -> str:
     metadata: the pairs not asked for, those with a single seed on a side), or ""."""
     note = (table.schema.metadata or {}).get(b"left_out")
     return f'<p class="note">{_e(note.decode())}</p>' if note else ""
-
-
-def _budget_text(budget: float, by: str) -> str:
-    """A budget as make compare labels it: hours with 2 decimals, steps and lives whole."""
-    return f"{budget:,.2f}" if by == "hours" else f"{int(budget):,}"
 
 
 def _one(value: object) -> str:

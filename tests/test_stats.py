@@ -259,3 +259,39 @@ def test_a_plot_over_many_experiments_gets_a_file_name_a_file_system_takes():
     name = profile_name(many, "lives", 8_024)
     assert len(name.encode()) < 255 and name.startswith("profile-12-experiments-")
     assert _exps_name(many) == _exps_name(list(many)) != _exps_name(many[:-1])  # stable, distinct
+
+
+def test_a_curve_by_lives_counts_each_seed_once_at_a_lives_count():
+    """Two checkpoints of seed 0 at one lives count (no life lost between them) were averaged
+    with each other and seed 1, weighting seed 0 twice and mixing in its older checkpoint: the
+    point is seed 0's newest (200) with seed 1, as compare's tables pick."""
+    from analysis.plots import _curve
+
+    rows = [_row("a", 100, 2.0), _row("a", 200, 8.0), _row("a", 300, 20.0)]
+    rows[1]["training_lives"] = rows[0]["training_lives"]  # 10 lives at steps 100 and 200
+    other = _row("a", 150, 4.0)
+    other["training_lives"] = 10
+    seeded = [(rows[0], 0), (rows[1], 0), (rows[2], 0), (other, 1)]
+    summary = pa.Table.from_pylist([{**r, "experiment": "a", "seed": s} for r, s in seeded])
+    c = _curve(summary, "a", "training_lives")
+    assert c["x"].tolist() == [10, 30]
+    assert c["mean"].tolist() == [6.0, 20.0]  # (8 + 4) / 2, not (2 + 8 + 4) / 3
+    assert c["seeds"].tolist() == [2, 1]
+    steps = _curve(summary, "a", "checkpoint_step")
+    assert steps["mean"].tolist() == [2.0, 4.0, 8.0, 20.0]
+
+
+def test_hours_budgets_of_a_short_run_keep_distinct_labels():
+    """A smoke run's checkpoints, seconds apart, all read 0.00 or 0.01 training hours in the
+    compare tables, the report and the profile plot's file name (one plot overwrote another)."""
+    from analysis.budgets import label
+    from analysis.plots import profile_name
+
+    seconds = [7.0, 14.0, 21.0, 36.0]
+    labels = [label(s / 3600, "hours") for s in seconds]
+    assert labels == ["0.00194", "0.00389", "0.00583", "0.0100"]
+    assert len({profile_name(["a"], "hours", s / 3600) for s in seconds}) == 4
+    assert [label(h, "hours") for h in (0.5, 1.0, 12.345, 1234.5)] == ["0.500", "1.00", "12.35", "1,234.50"]
+    assert (label(0.0, "hours"), label(25_000.0, "steps"), label(25_000.0, "steps", thousands="")) == (
+        "0.00", "25,000", "25000",
+    )  # fmt: skip
