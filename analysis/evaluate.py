@@ -8,6 +8,7 @@ one core, its own batch of games): the emulator, not the network, is most of the
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import multiprocessing as mp
 import os
@@ -15,7 +16,7 @@ import queue
 import signal
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
@@ -183,9 +184,12 @@ def _evaluate_in_workers(
     per_worker = max(1, games // workers)
     done: list[Episode] = []
     init = (progress, os.getpid())
-    pool = ProcessPoolExecutor(workers, mp_context=ctx, initializer=_worker_init, initargs=init)
+    pool: ProcessPoolExecutor | None = None
     try:
-        futures = [pool.submit(_worker_evaluate, spec, model_state, protocol, s, per_worker) for s in shares]
+        with _ctrl_c_held():  # the workers start with it held: their first second is deaf to it
+            pool = ProcessPoolExecutor(workers, mp_context=ctx, initializer=_worker_init, initargs=init)
+            work = (spec, model_state, protocol)
+            futures = [pool.submit(_worker_evaluate, *work, s, per_worker) for s in shares]
         while len(done) < len(ids):
             try:
                 ep = progress.get(timeout=0.5)
@@ -198,10 +202,28 @@ def _evaluate_in_workers(
         for f in futures:
             f.result()
     except BaseException:  # a Ctrl-C, a failed worker: the others' episodes would be thrown away
-        _end_workers(pool)
+        if pool is not None:
+            _end_workers(pool)
         raise
     pool.shutdown()
     return sorted(done, key=lambda e: e.episode)
+
+
+@contextlib.contextmanager
+def _ctrl_c_held() -> Iterator[None]:
+    """SIGINT blocked in this thread while the workers are spawned. A blocked mask is inherited
+    through fork and exec, so a Ctrl-C in a worker's start (importing torch, before its
+    initializer ignores SIGINT) waits instead of ending it with a traceback of its own; the
+    initializer's SIG_IGN then discards it. This process gets its own Ctrl-C when the mask is
+    restored (the signal was held, not lost), and ends the workers."""
+    if not hasattr(signal, "pthread_sigmask"):
+        yield
+        return
+    before = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, before)
 
 
 def _end_workers(pool: ProcessPoolExecutor) -> None:

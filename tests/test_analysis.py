@@ -838,6 +838,41 @@ def test_an_interrupted_evaluation_ends_its_workers_at_once(tmp_path):
 
 
 @pytest.mark.unit
+def test_a_ctrl_c_in_a_workers_start_is_not_its_end(tmp_path):
+    """A Ctrl-C reaches the terminal's whole process group, workers included. In a worker's
+    first second (importing torch, before its initializer ignores SIGINT) it ended the worker
+    with a traceback of its own, and the pool broke. Each worker here gets SIGINT every 20 ms
+    from the moment it exists: the evaluation still ends whole."""
+    import multiprocessing as mp
+    import signal
+
+    from tests.helpers import untrained_run
+
+    spec = small_spec("smoke-ram")
+    run = untrained_run(tmp_path / "runs", spec, (1000,))
+    weights = ck.load_torch(ck.verify(run.checkpoint_dir(1000)), "model")
+    net, _ = load_network(spec, weights, torch.device("cpu"))
+    stop, hit = threading.Event(), set()
+
+    def ctrl_c_the_workers() -> None:
+        while not stop.wait(0.02):
+            for child in mp.active_children():
+                with contextlib.suppress(ProcessLookupError, TypeError):
+                    os.kill(child.pid, signal.SIGINT)
+                    hit.add(child.pid)
+
+    sender = threading.Thread(target=ctrl_c_the_workers, daemon=True)
+    sender.start()
+    try:
+        done = evaluate(spec, net, PROTOCOL, torch.device("cpu"), parallel_games=2, workers=2)
+    finally:
+        stop.set()
+        sender.join()
+    assert len(hit) == 2  # both workers were sent it
+    assert [e.episode for e in done] == list(range(PROTOCOL.episodes))
+
+
+@pytest.mark.unit
 def test_two_checkpoints_at_one_lives_budget_count_as_the_newest():
     """No life lost between two checkpoints (Pong, Freeway, dense checkpoints): one budget of
     lives, where the seed's newer checkpoint is its result, not the older one."""
