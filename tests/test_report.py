@@ -226,9 +226,11 @@ def check_page(browser, page_path: Path) -> tuple[list[str], list[dict], dict]:
     return problems, cells, media
 
 
-def assert_numbers_are_the_parquets(cells: list[dict], results: Path) -> None:
+def assert_numbers_are_the_parquets(cells: list[dict], results: Path, committed: bool = False) -> None:
     """Every row and column of every compare table of ``results`` is on the page, shown as the
-    report formats it, with the exact value in its data attribute."""
+    report formats it, with the exact value in its data attribute. ``committed``: a page as
+    committed, written before hours budgets under one hour got 3 significant digits (then: 2
+    decimals, which it may show)."""
     compare_tables = {p.stem: pq.read_table(p) for p in (results / "compare").glob("*.parquet")}
     core = ("by-lives", "by-steps", "by-hours", "literature")
     assert set(core) <= set(compare_tables)
@@ -247,7 +249,10 @@ def assert_numbers_are_the_parquets(cells: list[dict], results: Path) -> None:
             if c["tag"] == "TD":  # a cell of a table as read
                 shown = report._shown(expected, c["column"])
             elif c["tag"] == "TH":  # a matched-budget table's budget
-                shown = report._budget_text(expected, c["table"].removeprefix("by-"))
+                by = c["table"].removeprefix("by-")
+                shown = report._budget_text(expected, by)
+                if committed and by == "hours" and c["text"].strip() == f"{expected:,.2f}":
+                    shown = f"{expected:,.2f}"
             else:  # a number of a matched-budget or improvement cell
                 shown = report._one(expected)
             assert c["text"].strip() == shown, where
@@ -485,7 +490,7 @@ def test_the_published_report_opens_in_chromium(browser):
     mark = json.loads((PUBLISHED / ".publication.json").read_text())
     for experiment in mark["experiments"]:  # every published experiment has its section
         assert f'id="s-exp-{experiment}"' in html, experiment
-    assert_numbers_are_the_parquets(cells, PUBLISHED)
+    assert_numbers_are_the_parquets(cells, PUBLISHED, committed=True)
 
 
 @pytest.mark.unit
