@@ -278,7 +278,8 @@ def _pairs(text: str, experiments: list[str] | None) -> list[tuple[str, str]] | 
 
 def cmd_compare(args: argparse.Namespace) -> int:
     from analysis import plots, tables
-    from analysis.compare import BUDGETS, PairsAcrossGames, compare
+    from analysis.across_games import game_of_experiments
+    from analysis.compare import BUDGETS, PairsAcrossGames, compare, raw_groups
 
     experiments = list(dict.fromkeys(args.exps.split()))  # one named twice is one experiment
     if not experiments:
@@ -300,7 +301,8 @@ def cmd_compare(args: argparse.Namespace) -> int:
     except PairsAcrossGames as e:
         raise UsageError(str(e)) from None
     summary = tables.read(Path(args.results), "summary", protocol.protocol_id)
-    plots.comparison_curves(summary, experiments, args.by, Path(args.results) / "plots")
+    for group in raw_groups(game_of_experiments(summary, experiments), experiments):  # a game's own
+        plots.comparison_curves(summary, group, args.by, Path(args.results) / "plots")
     print(f"\nwritten under {args.results}/compare and {args.results}/plots")
     return 0
 

@@ -191,8 +191,9 @@ def games_table(scored: Scored, agents: Agents) -> pa.Table:
                 "n_seeds": len(picks),
                 "reward_iqm": stats.iqm(raw),
                 "reward_mean": float(raw.mean()),
-                "human_normalized_iqm": stats.iqm(hn),
-                "human_normalized_mean": float(hn.mean()),
+                # null, not NaN, for a game outside Atari-57 (no reference scores: left out)
+                "human_normalized_iqm": None if ref is None else stats.iqm(hn),
+                "human_normalized_mean": None if ref is None else float(hn.mean()),
                 "random_score": None if ref is None else ref.random,
                 "human_score": None if ref is None else ref.human,
                 "dqn_score": None if ref is None else ref.dqn,

@@ -4,6 +4,7 @@ tables, the plots' names and titles and the report page (so the same budget read
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable
 
 BUDGETS = {  # the summary column a budget kind reads, and its scale
     "steps": ("checkpoint_step", 1.0),
@@ -13,11 +14,48 @@ BUDGETS = {  # the summary column a budget kind reads, and its scale
 UNITS = {"steps": "agent steps", "lives": "training lives", "hours": "training hours"}
 
 
-def label(budget: float, by: str, thousands: str = ",") -> str:
+def label(budget: float, by: str, thousands: str = ",", extra_decimals: int = 0) -> str:
     """Steps and lives whole; hours with 2 decimals from one hour up and 3 significant digits
     below it, so the checkpoints of a short run (seconds apart) keep distinct labels and file
-    names (at 2 decimals they all read 0.00 or 0.01)."""
+    names (at 2 decimals they all read 0.00 or 0.01); ``extra_decimals`` more where a table's
+    budgets need them (:func:`labels`)."""
+    if not math.isfinite(budget):
+        return str(budget)
     if by != "hours":
         return f"{int(budget):{thousands}}" if thousands else str(int(budget))
-    decimals = 2 if budget >= 1 or budget <= 0 else 2 - math.floor(math.log10(budget))
+    shown = float(f"{budget:.3g}")  # the digits it keeps decide how many: 0.9996 is 1.00, not 1.000
+    decimals = 2 if shown >= 1 or shown <= 0 else 2 - math.floor(math.log10(shown))
+    decimals += extra_decimals
     return f"{budget:{thousands}.{decimals}f}" if thousands else f"{budget:.{decimals}f}"
+
+
+def labels(values: Iterable[float], by: str, thousands: str = ",") -> dict[float, str]:
+    """The labels of one table's budgets: :func:`label`'s, with as many more decimals (up to 4)
+    as keep two budgets from reading the same (two seeds' checkpoints can be 0.2 s apart)."""
+    distinct = sorted(set(values))
+    for extra in range(5):
+        out = {v: label(v, by, thousands, extra) for v in distinct}
+        if len(set(out.values())) == len(distinct):
+            break
+    return out
+
+
+def grid(values: Iterable[float]) -> list[float]:
+    """The matched budgets of these checkpoint budgets (every one of them, in order): values
+    within a relative 1e-9 are one budget."""
+    out: list[float] = []
+    for b in sorted(values):
+        if not out or b > out[-1] * (1 + 1e-9):
+            out.append(b)
+    return out
+
+
+def newest_within(seed_rows: list[dict], by: str, budget: float) -> dict | None:
+    """A seed's result at ``budget``: its newest checkpoint row within it, or None where the seed
+    has not been trained that far (its newest checkpoint is not carried forward). Two
+    checkpoints may share a budget (no life lost between them): the newer one counts."""
+    column, scale = BUDGETS[by]
+    if max(r[column] for r in seed_rows) * scale < budget * (1 - 1e-9):
+        return None
+    within = [r for r in seed_rows if r[column] * scale <= budget * (1 + 1e-9)]
+    return max(within, key=lambda r: (r[column], r["checkpoint_step"])) if within else None

@@ -15,6 +15,7 @@ with human-normalised scores.
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -23,6 +24,7 @@ import pyarrow.csv as pacsv
 import pyarrow.parquet as pq
 
 from analysis import across_games as ag
+from analysis import budgets as budgets_of
 from analysis import science, stats, tables
 from analysis import scores as reference_scores
 from analysis.budgets import BUDGETS, UNITS
@@ -94,11 +96,7 @@ def budgets(summary: pa.Table, experiments: list[str], by: str) -> list[float]:
 
 def _grid(per: dict[str, dict[int, list[dict]]], by: str) -> list[float]:
     column, scale = BUDGETS[by]
-    grid: list[float] = []
-    for b in sorted({r[column] * scale for seeds in per.values() for rows in seeds.values() for r in rows}):
-        if not grid or b > grid[-1] * (1 + 1e-9):
-            grid.append(b)
-    return grid
+    return budgets_of.grid(r[column] * scale for seeds in per.values() for rs in seeds.values() for r in rs)
 
 
 def absent_note(shown: list[float], budget: float, by: str) -> str:
@@ -119,18 +117,15 @@ def seed_scores(summary: pa.Table, experiments: list[str], by: str) -> list[tupl
     within the budget, from the seeds trained that far (a run not yet at a budget is no result
     there: its newest checkpoint is not carried forward). The budgets are :func:`budgets`:
     every checkpoint of every seed of every experiment."""
-    column, scale = BUDGETS[by]
     per = _per_seed(summary, experiments)
     out = []
     for budget in _grid(per, by):
         for exp in experiments:
-            picks = []
-            for _, seed_rows in sorted(per[exp].items()):
-                if max(r[column] for r in seed_rows) * scale < budget * (1 - 1e-9):
-                    continue  # this seed has not been trained to the budget yet
-                within = [r for r in seed_rows if r[column] * scale <= budget * (1 + 1e-9)]
-                if within:  # the newest: two checkpoints may share a budget (no life lost between)
-                    picks.append(max(within, key=lambda r: (r[column], r["checkpoint_step"])))
+            picks = [
+                pick
+                for _, seed_rows in sorted(per[exp].items())
+                if (pick := budgets_of.newest_within(seed_rows, by, budget)) is not None
+            ]
             if picks:
                 out.append((float(budget), exp, picks))
     return out
@@ -301,7 +296,7 @@ def against_literature(summary: pa.Table, experiments: list[str]) -> pa.Table:
             {
                 "agent": f"{exp} (final, step {final}{of[final]})",
                 "score": means[final],
-                "human_normalized": human_normalized(means[final], game),
+                "human_normalized": _normalized(means[final], game),
                 "note": "final checkpoint",
             }
         )
@@ -309,13 +304,29 @@ def against_literature(summary: pa.Table, experiments: list[str]) -> pa.Table:
             {
                 "agent": f"{exp} (best, step {best}{of[best]})",
                 "score": means[best],
-                "human_normalized": human_normalized(means[best], game),
+                "human_normalized": _normalized(means[best], game),
                 "note": "best checkpoint, selected after the fact",
             }
         )
     for game in games:
         out += _literature_of(game)
-    return pa.Table.from_pylist(out)
+    return pa.Table.from_pylist(out, schema=LITERATURE_SCHEMA)
+
+
+LITERATURE_SCHEMA = pa.schema(
+    [
+        pa.field("agent", pa.string()),
+        pa.field("score", pa.float64()),
+        pa.field("human_normalized", pa.float64()),  # null for a game with no reference scores
+        pa.field("note", pa.string()),
+    ]
+)
+
+
+def _normalized(score: float, game: str) -> float | None:
+    """The human-normalised score, or None (a null, not NaN) for a game outside Atari-57."""
+    value = human_normalized(score, game)
+    return None if math.isnan(value) else value
 
 
 DER_NOTE = "literature (van Hasselt et al. 2019, Atari 100k)"
@@ -339,7 +350,7 @@ def _literature_of(game: str) -> list[dict]:
     if ref is not None and ref.der_100k is not None:
         named.append(("DER at 100k steps", ref.der_100k, DER_NOTE))
     return [
-        {"agent": f"{prefix}{name}", "score": v, "human_normalized": human_normalized(v, game), "note": note}
+        {"agent": f"{prefix}{name}", "score": v, "human_normalized": _normalized(v, game), "note": note}
         for name, v, note in named
     ]
 
@@ -360,13 +371,14 @@ def _cell(r: dict, stat: str) -> str:
 def markdown_matched(table: pa.Table, experiments: list[str], by: str, stat: str = "iqm") -> str:
     rows = table.to_pylist()
     lines = [f"| {UNITS[by]} | " + " | ".join(experiments) + " |", "|---" * (len(experiments) + 1) + "|"]
+    texts = budgets_of.labels((r["budget"] for r in rows), by)
     for b in sorted({r["budget"] for r in rows}):
         cells = []
         for exp in experiments:
             r = next((x for x in rows if x["budget"] == b and x["experiment"] == exp), None)
             shown = [x["budget"] for x in rows if x["experiment"] == exp]
             cells.append(absent_note(shown, b, by) if r is None else _cell(r, stat))
-        lines.append(f"| {_budget_label(b, by)} | " + " | ".join(cells) + " |")
+        lines.append(f"| {texts[b]} | " + " | ".join(cells) + " |")
     bases = sorted({f"{r['experiment']}: {r['basis']}" for r in rows})
     first, second = ("IQM", "mean") if stat == "iqm" else ("mean", "IQM")
     lines.append("")
@@ -404,9 +416,10 @@ def markdown_improvement(table: pa.Table, note: str = "") -> str:
             f"| {UNITS[by]} | X | Y | P(X > Y) [95% CI] | seeds X, Y |",
             "|---|---|---|---|---|",
         ]
+        texts = budgets_of.labels((r["budget"] for r in mine), by)
         for r in mine:
             lines.append(
-                f"| {_budget_label(r['budget'], by)} | {r['experiment_x']} | {r['experiment_y']} | "
+                f"| {texts[r['budget']]} | {r['experiment_x']} | {r['experiment_y']} | "
                 f"{_poi_cell(r)} | {r['n_seeds_x']}, {r['n_seeds_y']} |"
             )
         lines.append("")
@@ -436,7 +449,8 @@ def markdown_improvement_at(table: pa.Table, experiments: list[str], by: str, bu
 def markdown_literature(table: pa.Table) -> str:
     lines = ["| agent | score | human-normalised | note |", "|---|---|---|---|"]
     for r in table.to_pylist():
-        lines.append(f"| {r['agent']} | {r['score']:.1f} | {r['human_normalized']:.2f} | {r['note']} |")
+        normalized = "-" if r["human_normalized"] is None else f"{r['human_normalized']:.2f}"
+        lines.append(f"| {r['agent']} | {r['score']:.1f} | {normalized} | {r['note']} |")
     return "\n".join(lines)
 
 
@@ -519,24 +533,13 @@ def compare(
     write_all(out, "improvement", improved, markdown_improvement(improved, left_out))
     write_all(out, "literature", literature, md_lit)
     plots_dir = results_root / "plots" if plots_dir is None else plots_dir
-    plots.aggregate_curves(matched, experiments, by, plots_dir, plots.games_of(summary, experiments))
+    if not one_game:  # raw points of several games share no axis: the plots of each game's below
+        plots.remove_raw_plots(experiments, by, plots_dir)
+    for group in raw_groups(game_of, experiments):
+        plots.aggregate_curves(matched, group, by, plots_dir, plots.games_of(summary, group))
+        _raw_profile(summary, matched, group, by, profile_at, plots_dir)
     md = f"## Evaluation reward by {by} (IQM and mean over seeds)\n\n{md_matched}"
     if at is not None:
-        scores = {
-            exp: [p["reward_mean"] for p in picks]
-            for budget, exp, picks in seed_scores(summary, experiments, by)
-            if budget == at
-        }
-        # this compare's profile of these experiments is at ``at`` alone: one at an older budget
-        # would be shown beside it as current
-        current = plots.profile_name(list(scores), by, at)
-        for old in plots_dir.glob(plots.profile_name(list(scores), by, None)):
-            if old.name != current:
-                old.unlink(missing_ok=True)
-        if one_game:  # one threshold axis of raw points: across games, the profile over games
-            plots.performance_profile_plot(scores, by, at, plots_dir)
-        else:
-            (plots_dir / current).unlink(missing_ok=True)
         there = [r for r in improved.to_pylist() if r["budget_by"] == by and r["budget"] == at]
         paired = [e for e in experiments if any(e in (r["experiment_x"], r["experiment_y"]) for r in there)]
         if len(experiments) >= 2:
@@ -547,6 +550,38 @@ def compare(
     # the profile over games is at an agent-step budget: PROFILE_AT counts in BY's units
     md += across_games_tables(summary, experiments, out, plots_dir, profile_at if by == "steps" else None)
     return f"{md}\n\n## Against the literature\n\n{md_lit}"
+
+
+def raw_groups(game_of: dict[str, str], experiments: list[str]) -> list[list[str]]:
+    """The experiments whose raw points share one axis (a plot of rewards): all of them where
+    they are of one game; else those of each game that has two or more (a game's one
+    experiment is its learning curves), in the order given."""
+    games = list(dict.fromkeys(game_of[e] for e in experiments))
+    if len(games) <= 1:
+        return [experiments]
+    groups = [[e for e in experiments if game_of[e] == g] for g in games]
+    return [g for g in groups if len(g) >= 2]
+
+
+def _raw_profile(
+    summary: pa.Table, matched: pa.Table, group: list[str], by: str, profile_at: float | None, plots_dir: Path
+) -> None:
+    """The performance profile of ``group`` (one game) at the largest budget every one of them
+    reached (at most ``profile_at``); this compare's profile of them is at that budget alone:
+    one at an older budget would be shown beside it as current."""
+    from analysis import plots
+
+    at = common_budget(matched, group, profile_at)
+    for old in plots_dir.glob(plots.profile_name(group, by, None)):
+        if at is None or old.name != plots.profile_name(group, by, at):
+            old.unlink(missing_ok=True)
+    if at is not None:
+        scores = {
+            exp: [p["reward_mean"] for p in picks]
+            for b, exp, picks in seed_scores(summary, group, by)
+            if b == at
+        }
+        plots.performance_profile_plot(scores, by, at, plots_dir)
 
 
 def stored_science(results_root: Path, experiments: list[str]) -> dict[str, dict | None]:

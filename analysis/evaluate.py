@@ -211,19 +211,29 @@ def _evaluate_in_workers(
 
 @contextlib.contextmanager
 def _ctrl_c_held() -> Iterator[None]:
-    """SIGINT blocked in this thread while the workers are spawned. A blocked mask is inherited
-    through fork and exec, so a Ctrl-C in a worker's start (importing torch, before its
-    initializer ignores SIGINT) waits instead of ending it with a traceback of its own; the
-    initializer's SIG_IGN then discards it. This process gets its own Ctrl-C when the mask is
-    restored (the signal was held, not lost), and ends the workers."""
-    if not hasattr(signal, "pthread_sigmask"):
-        yield
-        return
-    before = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    """A Ctrl-C held off while the workers are spawned, then raised here. SIGINT is blocked in
+    this thread, and a blocked mask is inherited through fork and exec: a Ctrl-C in a worker's
+    start (importing torch, before its initializer ignores SIGINT) waits instead of ending it
+    with a traceback of its own, and the initializer's SIG_IGN discards it. This process may
+    still take it on another thread (tqdm's monitor): a handler records it, so the workers are
+    all spawned and registered (for :func:`_end_workers`) before KeyboardInterrupt is raised."""
+    caught: list[int] = []
+    main = threading.current_thread() is threading.main_thread()  # only it may set a handler
+    handler = signal.getsignal(signal.SIGINT) if main else None
+    record = handler is not None and handler is not signal.SIG_IGN  # an ignored one stays ignored
+    if record:
+        signal.signal(signal.SIGINT, lambda signum, frame: caught.append(signum))
+    masked = hasattr(signal, "pthread_sigmask")
+    before = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT}) if masked else set()
     try:
         yield
     finally:
-        signal.pthread_sigmask(signal.SIG_SETMASK, before)
+        if masked:  # one held in the mask arrives here, and is recorded
+            signal.pthread_sigmask(signal.SIG_SETMASK, before)
+        if record:
+            signal.signal(signal.SIGINT, handler)
+    if caught:
+        raise KeyboardInterrupt
 
 
 def _end_workers(pool: ProcessPoolExecutor) -> None:

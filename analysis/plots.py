@@ -19,7 +19,7 @@ from analysis.protocol import HUMAN_SCORE, LITERATURE, RANDOM_SCORE
 from analysis.scores import reference
 
 DQN_SCORE = LITERATURE["DQN"]
-X_AXES = {"steps": ("checkpoint_step", "agent steps"), "lives": ("training_lives", "training lives")}
+X_AXES = {"steps": "agent steps", "lives": "training lives"}  # hours: the curves are drawn against steps
 
 
 def _save(fig: plt.Figure, path: Path) -> None:
@@ -58,30 +58,31 @@ def games_of(summary: pa.Table, experiments: list[str]) -> set[str]:
     }
 
 
-def _curve(summary: pa.Table, experiment: str, column: str) -> dict[str, np.ndarray]:
-    """A point per value of ``column``, over the seeds there: each seed's newest checkpoint at
-    that value (two checkpoints share a lives count when no life was lost between them; the
-    seed counts once, as in compare's tables)."""
-    newest: dict[tuple[int, float], dict] = {}
+def _curve(summary: pa.Table, experiment: str, by: str) -> dict[str, np.ndarray]:
+    """A point at every checkpoint budget of the experiment's seeds (``by``: steps or lives),
+    over the seeds trained that far, each at its newest checkpoint within the budget: compare's
+    rule (analysis.budgets). Seeds' lives counts seldom coincide, so a point of only the seeds
+    with a checkpoint at exactly that x would zigzag from one seed to another."""
+    per: dict[int, list[dict]] = {}
     for r in summary.to_pylist():
-        key = (r["seed"], r[column])
-        if r["experiment"] == experiment and (
-            key not in newest or r["checkpoint_step"] > newest[key]["checkpoint_step"]
-        ):
-            newest[key] = r
-    by_x: dict[float, list[dict]] = {}
-    for (_, x), r in newest.items():
-        by_x.setdefault(x, []).append(r)
-    xs = np.array(sorted(by_x))
-    pick = lambda key, f: np.array([f([r[key] for r in by_x[x]]) for x in xs])  # noqa: E731
+        if r["experiment"] == experiment:
+            per.setdefault(r["seed"], []).append(r)
+    column, scale = budgets.BUDGETS[by]
+    xs, points = [], []
+    for budget in budgets.grid(r[column] * scale for rows in per.values() for r in rows):
+        picks = [p for rows in per.values() if (p := budgets.newest_within(rows, by, budget)) is not None]
+        if picks:
+            xs.append(budget)
+            points.append(picks)
+    pick = lambda key, f: np.array([f([r[key] for r in rows]) for rows in points])  # noqa: E731
     return {
-        "x": xs,
+        "x": np.array(xs),
         "mean": pick("reward_mean", np.mean),
         "min": pick("reward_min", np.min),
         "max": pick("reward_max", np.max),
         "lo": pick("reward_mean_ci_low", np.mean),
         "hi": pick("reward_mean_ci_high", np.mean),
-        "seeds": np.array([len({r["seed"] for r in by_x[x]}) for x in xs]),
+        "seeds": np.array([len(rows) for rows in points]),
     }
 
 
@@ -89,8 +90,8 @@ def learning_curves(summary: pa.Table, experiment: str, out_dir: Path) -> list[P
     """Mean with min/max band and 95% CI, against steps and against lives."""
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = []
-    for axis, (column, label) in X_AXES.items():
-        c = _curve(summary, experiment, column)
+    for axis, label in X_AXES.items():
+        c = _curve(summary, experiment, axis)
         fig, ax = plt.subplots(figsize=(8, 4.5))
         ax.fill_between(c["x"], c["min"], c["max"], alpha=0.15, label="min-max over episodes")
         # one seed at a point: its mean's bootstrap CI; several: their CIs' bounds averaged, no CI
@@ -109,12 +110,12 @@ def learning_curves(summary: pa.Table, experiment: str, out_dir: Path) -> list[P
 
 
 def comparison_curves(summary: pa.Table, experiments: list[str], by: str, out_dir: Path) -> Path:
-    by = by if by in X_AXES else "steps"  # hours: the curves are drawn against steps
-    column, label = X_AXES[by]
+    by = by if by in X_AXES else "steps"
+    label = X_AXES[by]
     fig, ax = plt.subplots(figsize=(8, 4.5))
     top = 0.0
     for exp in experiments:
-        c = _curve(summary, exp, column)
+        c = _curve(summary, exp, by)
         ax.fill_between(c["x"], c["lo"], c["hi"], alpha=0.25)
         ax.plot(c["x"], c["mean"], marker="o", label=exp)
         top = max(top, float(c["hi"].max()))
@@ -169,9 +170,23 @@ def aggregate_curves(
     )
     ax.legend(fontsize=8)
     out_dir.mkdir(parents=True, exist_ok=True)
-    path = out_dir / f"aggregate-{_exps_name(experiments)}-by-{by}.png"
+    path = out_dir / aggregate_name(experiments, by)
     _save(fig, path)
     return path
+
+
+def aggregate_name(experiments: list[str], by: str) -> str:
+    return f"aggregate-{_exps_name(experiments)}-by-{by}.png"
+
+
+def remove_raw_plots(experiments: list[str], by: str, out_dir: Path) -> None:
+    """Remove the aggregate and comparison curves and the profiles of ``experiments`` together (a compare of
+    them, of several games, draws raw plots game by game: an older one of all of them on one
+    axis would be shown as current)."""
+    (out_dir / aggregate_name(experiments, by)).unlink(missing_ok=True)
+    (out_dir / f"compare-{_exps_name(experiments)}-by-{by}.png").unlink(missing_ok=True)
+    for old in out_dir.glob(profile_name(experiments, by, None)):
+        old.unlink(missing_ok=True)
 
 
 def profile_name(experiments: list[str], by: str, budget: float | None) -> str:

@@ -32,8 +32,9 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from analysis import plots, science, tables
+from analysis.across_games import game_of_experiments
 from analysis.analyze import UnreadableSpec, evaluable, runs_of, spec_of
-from analysis.compare import BUDGETS, PairsAcrossGames, compare, refuse_pairs_across_games
+from analysis.compare import BUDGETS, PairsAcrossGames, compare, raw_groups, refuse_pairs_across_games
 from analysis.protocol import Protocol, row_game
 from analysis.publication import (
     EXPORTED_UNRECORDED,
@@ -756,8 +757,9 @@ def _publish_into(
         compare(build, everything, by, protocol.protocol_id, stat=stat, pairs=pairs)
     listed = set(out.files)  # and compare's plots: aggregates, profiles, the profile over games
     out.files += sorted(p for p in (build / "plots").glob("*.png") if p not in listed)
-    for by in plots.X_AXES:
-        out.files.append(plots.comparison_curves(summary, everything, by, build / "plots"))
+    for group in raw_groups(game_of_experiments(summary, everything), everything):  # a game's own
+        for by in plots.X_AXES:
+            out.files.append(plots.comparison_curves(summary, group, by, build / "plots"))
     out.files += sorted((build / "compare").glob("*"))
     out.files.append(write_report(build, build / "runs", everything, partial_runs=partial_runs))
     return out

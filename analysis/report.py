@@ -34,8 +34,10 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from analysis import plots, tables
+from analysis import scores as reference_scores
 from analysis.budgets import UNITS
 from analysis.budgets import label as _budget_text
+from analysis.budgets import labels as budget_labels
 from analysis.compare import absent_note
 from analysis.publication import MARKER, TRAINING, TrainingRecord, read_record, why_partial
 from dqn_core.run_folder import RunFolder, find_runs
@@ -271,10 +273,22 @@ def _shown(value: object, column: str) -> str:
     if isinstance(value, int):
         return f"{value:,}"
     if isinstance(value, float):
+        if math.isnan(value):  # summary's human-normalised mean of a game with no reference scores
+            return "–"
         if column == "budget" and math.isfinite(value) and value.is_integer():
             return f"{int(value):,}"
         return f"{value:,.2f}"
     return str(value)
+
+
+def _budget_texts(data: list[dict]) -> dict[str, dict[float, str]]:
+    """The labels of a compare table's budgets, by budget kind (rows with ``budget_by``), as
+    make compare writes them: one label per budget, never two budgets under one label."""
+    kinds: dict[str, list[float]] = {}
+    for r in data:
+        if isinstance(r.get("budget_by"), str) and isinstance(r.get("budget"), float):
+            kinds.setdefault(r["budget_by"], []).append(r["budget"])
+    return {by: budget_labels(values, by) for by, values in kinds.items()}
 
 
 def _raw(value: object) -> str:
@@ -307,6 +321,7 @@ def _table(
     ``data-value`` (its raw value; ``data-null`` where null)."""
     columns = table.column_names
     data = table.to_pylist()
+    texts = _budget_texts(data)
     picked = range(len(data)) if rows is None else rows
     head = "".join(f'<th title="{_e(c)}">{_e((labels or {}).get(c, c))}</th>' for c in columns)
     lines = [f'<table class="data" data-table="{_e(name)}">', f"<thead><tr>{head}</tr></thead>", "<tbody>"]
@@ -318,7 +333,8 @@ def _table(
             if css and c in css:
                 klass += f" {css[c]}{_e(re.sub(r'[^a-z]+', '-', str(v).lower()).split('-')[0])}"
             attrs = f' class="{klass.strip()}"' if klass.strip() else ""
-            cells.append(f"<td{attrs}{_cell(i, c, v)}>{_e(_shown(v, c))}</td>")
+            text = texts.get(data[i].get("budget_by"), {}).get(v) if c == "budget" else None
+            cells.append(f"<td{attrs}{_cell(i, c, v)}>{_e(text or _shown(v, c))}</td>")
         lines.append("<tr>" + "".join(cells) + "</tr>")
     lines.append("</tbody></table>")
     return "\n".join(lines)
@@ -346,10 +362,11 @@ def _matched(name: str, table: pa.Table, rows: list[int], experiments: list[str]
     shown_exps = [e for e in experiments if any(data[i]["experiment"] == e for i in wanted)]
     head = f"<th>{_e(UNITS.get(by, by))}</th>" + "".join(f"<th>{_e(e)}</th>" for e in shown_exps)
     lines = [f'<table class="data" data-table="{_e(name)}">', f"<thead><tr>{head}</tr></thead>", "<tbody>"]
+    texts = _budget_texts(data).get(by, {})
     for budget in sorted({data[i]["budget"] for i in wanted}):
         at = {data[i]["experiment"]: i for i in wanted if data[i]["budget"] == budget}
         first = min(at.values())
-        label = _budget_text(budget, by)
+        label = texts.get(budget) or _budget_text(budget, by)
         cells = [f"<th{_cell(first, 'budget', budget)}>{_e(label)}</th>"]
         for exp in shown_exps:
             if exp not in at:  # why, where it has a checkpoint within the budget (make compare's words)
@@ -408,7 +425,7 @@ def _improvement(
         top = max(data[i]["budget"] for i in mine)
         at = {(data[i]["experiment_x"], data[i]["experiment_y"]): i for i in mine if data[i]["budget"] == top}
         exps = [e for e in experiments if any(e in pair for pair in at)]
-        label = _budget_text(top, by)
+        label = _budget_texts(data).get(by, {}).get(top) or _budget_text(top, by)
         out.append(f'<p class="note">P(row &gt; column) at {_e(label)} {_e(UNITS.get(by, by))}:</p>')
         head = "<th>X \\ Y</th>" + "".join(f"<th>{_e(e)}</th>" for e in exps)
         lines = [
@@ -443,7 +460,9 @@ def _left_out(table: pa.Table) -> str:
 
 
 def _one(value: object) -> str:
-    return "–" if value is None else f"{value:,.2f}" if abs(value) <= 1 else f"{value:,.1f}"
+    if value is None or (isinstance(value, float) and math.isnan(value)):
+        return "–"
+    return f"{value:,.2f}" if abs(value) <= 1 else f"{value:,.1f}"
 
 
 # the columns that name a row's experiments: a row belongs to a section when all of them do
@@ -912,6 +931,12 @@ def _agent_section(
         f"<h3>{_e(agent)}</h3>",
         f'<p class="note">{len(member)} games: {_e(listed)}.</p>',
     ]
+    unscored = sorted(g for g in member if reference_scores.reference(g) is None)
+    if unscored:
+        out.append(
+            f'<p class="note">Left out of the human-normalised scores and the aggregates (no random '
+            f"and human reference scores): {_e(', '.join(unscored))}.</p>"
+        )
     need = {"budget_steps", "agent", "over", *AGGREGATE_STATISTICS}
     agg = aggregate.to_pylist() if aggregate is not None and need <= set(aggregate.column_names) else []
     mine = _newest_first(agg, [i for i, r in enumerate(agg) if r["agent"] == agent])

@@ -170,6 +170,18 @@ def test_a_game_without_reference_scores_is_left_out_of_the_aggregates_and_named
     assert [p.name for p in (results / "plots").glob("profile-games-*.png")] == [
         "profile-games-a-vs-b-steps-1000.png"
     ]
+    # (audit) its per-game rows hold nulls, not NaN the page printed as "nan", and the page says so
+    games = pq.read_table(results / "compare" / "games.parquet").to_pylist()
+    pooyan = [r for r in games if r["game"] == "pooyan"]
+    assert pooyan and all(
+        r["human_normalized_iqm"] is None and r["human_normalized_mean"] is None for r in pooyan
+    )
+    assert all(r["human_normalized_mean"] is not None for r in games if r["game"] != "pooyan")
+    from analysis import report
+
+    page = report.write_report(results, None, [*REWARDS, "a.pooyan", "b.pooyan"]).read_text()
+    assert ">nan<" not in page
+    assert "the aggregates (no random and human reference scores): pooyan" in page
 
 
 def test_a_compare_of_other_experiments_removes_the_last_ones_tables_across_games(results):

@@ -4,6 +4,7 @@ import contextlib
 import os
 import shutil
 import threading
+import time
 from pathlib import Path
 
 import cv2
@@ -870,6 +871,31 @@ def test_a_ctrl_c_in_a_workers_start_is_not_its_end(tmp_path):
         sender.join()
     assert len(hit) == 2  # both workers were sent it
     assert [e.episode for e in done] == list(range(PROTOCOL.episodes))
+
+
+@pytest.mark.unit
+def test_a_ctrl_c_while_workers_are_spawned_is_raised_once_they_all_are():
+    """Audit: with a second thread in the process (tqdm's monitor), a Ctrl-C while workers were
+    spawned was taken there and raised at once, between a worker's start and its registration
+    (a worker the parent could not end). It is now recorded and raised after the window."""
+    import signal
+
+    from analysis.evaluate import _ctrl_c_held
+
+    idle = threading.Event()
+    other = threading.Thread(target=idle.wait, daemon=True)  # SIGINT not blocked in this one
+    other.start()
+    reached = []
+    try:
+        with pytest.raises(KeyboardInterrupt), _ctrl_c_held():
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(0.2)
+            reached.append("the whole window")
+    finally:
+        idle.set()
+    assert reached == ["the whole window"]
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # as it was
+    assert signal.SIGINT not in signal.pthread_sigmask(signal.SIG_BLOCK, set())
 
 
 @pytest.mark.unit

@@ -237,6 +237,7 @@ def assert_numbers_are_the_parquets(cells: list[dict], results: Path, committed:
     # (agents-improvement may be empty: one agent across games has no pair)
     assert all(compare_tables[n].num_rows > 0 for n in core) and cells, "nothing to check"
     seen: dict[str, set[tuple[int, str]]] = {name: set() for name in compare_tables}
+    texts = {name: report._budget_texts(t.to_pylist()) for name, t in compare_tables.items()}
     for c in cells:
         if c["table"] not in compare_tables:
             continue
@@ -246,13 +247,13 @@ def assert_numbers_are_the_parquets(cells: list[dict], results: Path, committed:
             assert c["isNull"], where
         elif isinstance(expected, float):
             assert float(c["value"]) == expected, where
-            if c["tag"] == "TD":  # a cell of a table as read
-                shown = report._shown(expected, c["column"])
-            elif c["tag"] == "TH":  # a matched-budget table's budget
-                by = c["table"].removeprefix("by-")
-                shown = report._budget_text(expected, by)
+            by = compare_tables[c["table"]].to_pylist()[c["row"]].get("budget_by")
+            if c["column"] == "budget" and by in texts[c["table"]]:  # as the table labels its budgets
+                shown = texts[c["table"]][by][expected]
                 if committed and by == "hours" and c["text"].strip() == f"{expected:,.2f}":
                     shown = f"{expected:,.2f}"
+            elif c["tag"] == "TD":  # a cell of a table as read
+                shown = report._shown(expected, c["column"])
             else:  # a number of a matched-budget or improvement cell
                 shown = report._one(expected)
             assert c["text"].strip() == shown, where

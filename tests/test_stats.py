@@ -261,24 +261,31 @@ def test_a_plot_over_many_experiments_gets_a_file_name_a_file_system_takes():
     assert _exps_name(many) == _exps_name(list(many)) != _exps_name(many[:-1])  # stable, distinct
 
 
-def test_a_curve_by_lives_counts_each_seed_once_at_a_lives_count():
-    """Two checkpoints of seed 0 at one lives count (no life lost between them) were averaged
-    with each other and seed 1, weighting seed 0 twice and mixing in its older checkpoint: the
-    point is seed 0's newest (200) with seed 1, as compare's tables pick."""
+def test_a_curve_by_lives_is_over_the_seeds_at_each_budget_as_compare_picks():
+    """Seeds' lives counts seldom coincide: a point per distinct lives count of only the seeds
+    with a checkpoint exactly there went from one seed to another (1, 10, 3, 30 here), and two
+    checkpoints of one seed at one lives count were averaged together. Each point is now every
+    seed trained that far, at its newest checkpoint within the budget (compare's rule)."""
     from analysis.plots import _curve
 
-    rows = [_row("a", 100, 2.0), _row("a", 200, 8.0), _row("a", 300, 20.0)]
-    rows[1]["training_lives"] = rows[0]["training_lives"]  # 10 lives at steps 100 and 200
-    other = _row("a", 150, 4.0)
-    other["training_lives"] = 10
-    seeded = [(rows[0], 0), (rows[1], 0), (rows[2], 0), (other, 1)]
-    summary = pa.Table.from_pylist([{**r, "experiment": "a", "seed": s} for r, s in seeded])
-    c = _curve(summary, "a", "training_lives")
-    assert c["x"].tolist() == [10, 30]
-    assert c["mean"].tolist() == [6.0, 20.0]  # (8 + 4) / 2, not (2 + 8 + 4) / 3
-    assert c["seeds"].tolist() == [2, 1]
-    steps = _curve(summary, "a", "checkpoint_step")
-    assert steps["mean"].tolist() == [2.0, 4.0, 8.0, 20.0]
+    def row(seed: int, step: int, lives: int, mean: float) -> dict:
+        return {**_row("a", step, mean), "experiment": "a", "seed": seed, "training_lives": lives}
+
+    zigzag = pa.Table.from_pylist(
+        [row(0, 100, 10, 1.0), row(0, 300, 30, 3.0), row(1, 200, 20, 10.0), row(1, 400, 40, 30.0)]
+    )
+    c = _curve(zigzag, "a", "lives")
+    assert c["x"].tolist() == [10, 20, 30, 40]
+    assert c["mean"].tolist() == [1.0, 5.5, 6.5, 30.0]  # seed 1 has none by 10; seed 0 stops at 30
+    assert c["seeds"].tolist() == [1, 2, 2, 1]
+    assert c["min"].tolist() == [0.0, 0.0, 2.0, 29.0] and c["hi"].tolist() == [1.5, 6.0, 7.0, 30.5]
+    shared = pa.Table.from_pylist(
+        [row(0, 100, 10, 2.0), row(0, 200, 10, 8.0), row(0, 300, 30, 20.0), row(1, 150, 10, 4.0)]
+    )
+    c = _curve(shared, "a", "lives")
+    assert (c["x"].tolist(), c["mean"].tolist()) == ([10, 30], [6.0, 20.0])  # (8 + 4) / 2, not / 3
+    steps = _curve(shared, "a", "steps")
+    assert steps["mean"].tolist() == [2.0, 3.0, 8.0, 20.0]  # at 150: seed 0's 100 with seed 1's 150
 
 
 def test_hours_budgets_of_a_short_run_keep_distinct_labels():
@@ -295,3 +302,42 @@ def test_hours_budgets_of_a_short_run_keep_distinct_labels():
     assert (label(0.0, "hours"), label(25_000.0, "steps"), label(25_000.0, "steps", thousands="")) == (
         "0.00", "25,000", "25000",
     )  # fmt: skip
+    assert [label(h, "hours") for h in (0.9996, 0.09996, float("nan"))] == ["1.00", "0.100", "nan"]
+
+
+def test_a_tables_hours_budgets_get_the_decimals_that_keep_them_apart():
+    """Two seeds' checkpoints 0.2 s apart (952.6 s and 952.8 s in the published sweep) read
+    0.265 both: one label named two rows of the table. A table's labels get as many more
+    decimals as keep every budget apart, and only where needed."""
+    from analysis.budgets import labels
+
+    seconds = [952.6, 952.8, 1800.0, 7200.0]
+    texts = labels([s / 3600 for s in seconds], "hours")
+    assert list(texts.values()) == ["0.2646", "0.2647", "0.5000", "2.000"]  # one decimal more, each
+    assert list(labels([0.25, 0.5, 2.0], "hours").values()) == ["0.250", "0.500", "2.00"]
+    assert labels([2_805.0, 2_903.0], "steps") == {2_805.0: "2,805", 2_903.0: "2,903"}
+
+
+def test_a_compare_over_several_games_draws_each_games_raw_plots_and_none_mixed(tmp_path):
+    """A publication keeping Breakout experiments beside a sweep over games compared them all
+    at once: the raw profile was skipped for every experiment (Breakout's too) and one
+    aggregate curve put Breakout's and Pong's points on one axis. Each game of two or more
+    experiments now gets its own, and an older mixed plot is removed."""
+    for exp, game in (("a", "breakout"), ("b", "breakout"), ("p", "pong")):
+        for seed in (0, 1):
+            for step, mean in ((100, 1.0 + seed), (200, 5.0 + seed)):
+                row = {**_row(exp, step, mean if game == "breakout" else -20.0 + mean), "game": game}
+                table = pa.Table.from_pylist([row], schema=tables.SUMMARY_SCHEMA)
+                folder = tables.partition_dir(tmp_path, "summary", exp, seed)
+                assert tables.write_once(table, folder / tables.file_name(step, PROTOCOL_ID))
+    plots_dir = tmp_path / "plots"
+    plots_dir.mkdir()
+    mixed = ("aggregate-a-vs-b-vs-p-by-steps.png", "profile-a-vs-b-vs-p-at-100-steps.png")
+    stale = [plots_dir / n for n in mixed]
+    for path in stale:
+        path.write_bytes(b"an older compare's")
+    compare(tmp_path, ["a", "b", "p"], "steps", PROTOCOL_ID)
+    drawn = sorted(p.name for p in plots_dir.glob("*.png"))
+    assert "aggregate-a-vs-b-by-steps.png" in drawn and "profile-a-vs-b-at-200-steps.png" in drawn
+    assert not any(p.exists() for p in stale)
+    assert not {"aggregate-p-by-steps.png", "profile-p-at-200-steps.png"} & set(drawn)  # Pong alone: none
