@@ -278,7 +278,6 @@ def _pairs(text: str, experiments: list[str] | None) -> list[tuple[str, str]] | 
 
 def cmd_compare(args: argparse.Namespace) -> int:
     from analysis import plots, tables
-    from analysis.across_games import game_of_experiments
     from analysis.compare import BUDGETS, PairsAcrossGames, compare, raw_groups
 
     experiments = list(dict.fromkeys(args.exps.split()))  # one named twice is one experiment
@@ -301,7 +300,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
     except PairsAcrossGames as e:
         raise UsageError(str(e)) from None
     summary = tables.read(Path(args.results), "summary", protocol.protocol_id)
-    for group in raw_groups(game_of_experiments(summary, experiments), experiments):  # a game's own
+    for group in raw_groups(summary, experiments):  # a game's own: raw points of two share no axis
         plots.comparison_curves(summary, group, args.by, Path(args.results) / "plots")
     print(f"\nwritten under {args.results}/compare and {args.results}/plots")
     return 0

@@ -535,7 +535,7 @@ def compare(
     plots_dir = results_root / "plots" if plots_dir is None else plots_dir
     if not one_game:  # raw points of several games share no axis: the plots of each game's below
         plots.remove_raw_plots(experiments, by, plots_dir)
-    for group in raw_groups(game_of, experiments):
+    for group in raw_groups(summary, experiments):
         plots.aggregate_curves(matched, group, by, plots_dir, plots.games_of(summary, group))
         _raw_profile(summary, matched, group, by, profile_at, plots_dir)
     md = f"## Evaluation reward by {by} (IQM and mean over seeds)\n\n{md_matched}"
@@ -552,10 +552,11 @@ def compare(
     return f"{md}\n\n## Against the literature\n\n{md_lit}"
 
 
-def raw_groups(game_of: dict[str, str], experiments: list[str]) -> list[list[str]]:
+def raw_groups(summary: pa.Table, experiments: list[str]) -> list[list[str]]:
     """The experiments whose raw points share one axis (a plot of rewards): all of them where
     they are of one game; else those of each game that has two or more (a game's one
-    experiment is its learning curves), in the order given."""
+    experiment is its learning curves), in the order given. Each has rows in ``summary``."""
+    game_of = ag.game_of_experiments(summary, experiments)
     games = list(dict.fromkeys(game_of[e] for e in experiments))
     if len(games) <= 1:
         return [experiments]

@@ -180,9 +180,9 @@ def aggregate_name(experiments: list[str], by: str) -> str:
 
 
 def remove_raw_plots(experiments: list[str], by: str, out_dir: Path) -> None:
-    """Remove the aggregate and comparison curves and the profiles of ``experiments`` together (a compare of
-    them, of several games, draws raw plots game by game: an older one of all of them on one
-    axis would be shown as current)."""
+    """Remove the aggregate and comparison curves and the profiles of ``experiments`` together
+    (a compare of them, of several games, draws raw plots game by game: an older one of all of
+    them on one axis would be shown as current)."""
     (out_dir / aggregate_name(experiments, by)).unlink(missing_ok=True)
     (out_dir / f"compare-{_exps_name(experiments)}-by-{by}.png").unlink(missing_ok=True)
     for old in out_dir.glob(profile_name(experiments, by, None)):

@@ -32,7 +32,6 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from analysis import plots, science, tables
-from analysis.across_games import game_of_experiments
 from analysis.analyze import UnreadableSpec, evaluable, runs_of, spec_of
 from analysis.compare import BUDGETS, PairsAcrossGames, compare, raw_groups, refuse_pairs_across_games
 from analysis.protocol import Protocol, row_game
@@ -757,7 +756,7 @@ def _publish_into(
         compare(build, everything, by, protocol.protocol_id, stat=stat, pairs=pairs)
     listed = set(out.files)  # and compare's plots: aggregates, profiles, the profile over games
     out.files += sorted(p for p in (build / "plots").glob("*.png") if p not in listed)
-    for group in raw_groups(game_of_experiments(summary, everything), everything):  # a game's own
+    for group in raw_groups(summary, everything):  # a game's own: raw points of two share no axis
         for by in plots.X_AXES:
             out.files.append(plots.comparison_curves(summary, group, by, build / "plots"))
     out.files += sorted((build / "compare").glob("*"))

@@ -418,6 +418,7 @@ def _improvement(
     need = {"budget_by", "budget", "experiment_x", "experiment_y", "probability_of_improvement"}
     wanted = [i for i in rows if need <= data[i].keys()]
     out = []
+    texts = _budget_texts(data)
     for by in sorted(
         {data[i]["budget_by"] for i in wanted}, key=lambda b: _budget_order(f"by-{b}", several_games)
     ):
@@ -425,7 +426,7 @@ def _improvement(
         top = max(data[i]["budget"] for i in mine)
         at = {(data[i]["experiment_x"], data[i]["experiment_y"]): i for i in mine if data[i]["budget"] == top}
         exps = [e for e in experiments if any(e in pair for pair in at)]
-        label = _budget_texts(data).get(by, {}).get(top) or _budget_text(top, by)
+        label = texts.get(by, {}).get(top) or _budget_text(top, by)
         out.append(f'<p class="note">P(row &gt; column) at {_e(label)} {_e(UNITS.get(by, by))}:</p>')
         head = "<th>X \\ Y</th>" + "".join(f"<th>{_e(e)}</th>" for e in exps)
         lines = [
