@@ -8,16 +8,9 @@ one core, its own batch of games): the emulator, not the network, is most of the
 
 from __future__ import annotations
 
-import contextlib
-import ctypes
 import multiprocessing as mp
-import os
 import queue
-import signal
-import threading
-import time
-from collections.abc import Callable, Iterator, Sequence
-from concurrent.futures import ProcessPoolExecutor
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -25,6 +18,7 @@ import numpy as np
 import torch
 
 from analysis.protocol import Protocol
+from analysis.workers import raise_if_failed, spawned
 from dqn_core.envs import env_of
 from dqn_core.networks import build_q_network, place
 from jobs.spec import ExperimentSpec
@@ -121,39 +115,12 @@ def evaluate(
 
 
 _progress: Any = None  # the worker's end of the parent's episode queue
-PR_SET_PDEATHSIG = 1  # linux/prctl.h
 
 
-def _worker_init(progress: Any, parent_pid: int) -> None:
+def _worker_init(progress: Any) -> None:
     global _progress
     _progress = progress
-    _end_with_parent(parent_pid)
-    # a Ctrl-C at the terminal reaches the whole process group: the parent alone answers it
-    # (and ends its workers), so no worker prints a traceback of its own
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
     torch.set_num_threads(1)  # one core per worker; the workers fill the machine together
-
-
-def _end_with_parent(parent_pid: int) -> None:
-    """A worker ends when the analysis that spawned it does, even by ``kill -9`` (else it
-    lives on, ~250 MB, blocked on a queue nobody reads): the kernel sends it SIGKILL when its
-    parent dies (PR_SET_PDEATHSIG; Linux), and a thread watches the parent where prctl is not
-    there. The parent may have died before prctl: then it ends now."""
-    try:
-        libc = ctypes.CDLL(None, use_errno=True)
-        armed = libc.prctl(PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0) == 0
-    except (OSError, AttributeError):
-        armed = False
-    if os.getppid() != parent_pid:
-        os._exit(1)
-    if not armed:
-        threading.Thread(target=_watch_parent, args=(parent_pid,), daemon=True).start()
-
-
-def _watch_parent(parent_pid: int) -> None:
-    while os.getppid() == parent_pid:
-        time.sleep(1.0)
-    os._exit(1)
 
 
 def _worker_evaluate(
@@ -177,78 +144,25 @@ def _evaluate_in_workers(
 ) -> list[Episode]:
     """Deal ``ids`` round-robin to ``workers`` spawned processes and gather their episodes as
     they end. A worker's exception (or death) is raised here, with no partial result."""
-    ctx = mp.get_context("spawn")  # never fork a process that has started torch's threads
-    progress = ctx.Queue()
+    progress = mp.get_context("spawn").Queue()
     model_state = {k: v.detach().cpu() for k, v in net.state_dict().items()}
-    shares = [ids[w::workers] for w in range(workers)]
     per_worker = max(1, games // workers)
+    work = (spec, model_state, protocol)
+    jobs = [(_worker_evaluate, (*work, ids[w::workers], per_worker)) for w in range(workers)]
     done: list[Episode] = []
-    init = (progress, os.getpid())
-    pool: ProcessPoolExecutor | None = None
-    try:
-        with _ctrl_c_held():  # the workers start with it held: their first second is deaf to it
-            pool = ProcessPoolExecutor(workers, mp_context=ctx, initializer=_worker_init, initargs=init)
-            work = (spec, model_state, protocol)
-            futures = [pool.submit(_worker_evaluate, *work, s, per_worker) for s in shares]
+    with spawned(workers, jobs, _worker_init, (progress,)) as futures:
         while len(done) < len(ids):
             try:
                 ep = progress.get(timeout=0.5)
             except queue.Empty:
-                _raise_if_failed(futures)
+                raise_if_failed(futures)
                 continue
             done.append(ep)
             if on_episode is not None:
                 on_episode(ep)
         for f in futures:
             f.result()
-    except BaseException:  # a Ctrl-C, a failed worker: the others' episodes would be thrown away
-        if pool is not None:
-            _end_workers(pool)
-        raise
-    pool.shutdown()
     return sorted(done, key=lambda e: e.episode)
-
-
-@contextlib.contextmanager
-def _ctrl_c_held() -> Iterator[None]:
-    """A Ctrl-C held off while the workers are spawned, then raised here. SIGINT is blocked in
-    this thread, and a blocked mask is inherited through fork and exec: a Ctrl-C in a worker's
-    start (importing torch, before its initializer ignores SIGINT) waits instead of ending it
-    with a traceback of its own, and the initializer's SIG_IGN discards it. This process may
-    still take it on another thread (tqdm's monitor): a handler records it, so the workers are
-    all spawned and registered (for :func:`_end_workers`) before KeyboardInterrupt is raised."""
-    caught: list[int] = []
-    main = threading.current_thread() is threading.main_thread()  # only it may set a handler
-    handler = signal.getsignal(signal.SIGINT) if main else None
-    record = handler is not None and handler is not signal.SIG_IGN  # an ignored one stays ignored
-    if record:
-        signal.signal(signal.SIGINT, lambda signum, frame: caught.append(signum))
-    masked = hasattr(signal, "pthread_sigmask")
-    before = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT}) if masked else set()
-    try:
-        yield
-    finally:
-        if masked:  # one held in the mask arrives here, and is recorded
-            signal.pthread_sigmask(signal.SIG_SETMASK, before)
-        if record:
-            signal.signal(signal.SIGINT, handler)
-    if caught:
-        raise KeyboardInterrupt
-
-
-def _end_workers(pool: ProcessPoolExecutor) -> None:
-    """End the workers now: ``shutdown`` alone waits until each has played its whole share,
-    which after a Ctrl-C is most of an evaluation. The executor has no public way to end its
-    processes before Python 3.14 (``terminate_workers``), hence its ``_processes``."""
-    for process in list((getattr(pool, "_processes", None) or {}).values()):
-        process.terminate()
-    pool.shutdown(wait=True, cancel_futures=True)
-
-
-def _raise_if_failed(futures: list[Any]) -> None:
-    for f in futures:
-        if f.done() and f.exception() is not None:
-            raise f.exception()
 
 
 def replay_episode(

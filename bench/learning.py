@@ -14,13 +14,12 @@ from __future__ import annotations
 
 import argparse
 import logging
-import multiprocessing
 import os
 import statistics
+import sys
 import tempfile
 import time
 from collections.abc import Callable, Iterator
-from concurrent.futures import ProcessPoolExecutor
 from contextlib import contextmanager
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -28,6 +27,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from analysis.workers import spawned
 from dqn_core import agent as agent_mod
 from dqn_core import checkpoint as ck
 from dqn_core import machine, trainer
@@ -188,7 +188,8 @@ def study(
     """Every seed trained and scored, ``workers`` at a time (default: one per usable core; the
     cartpole experiment trains on one thread). Always in worker processes, each a fresh
     interpreter (spawn, not fork: a forked torch thread pool can hang): what a worker patches
-    stays there, and what it needs comes as arguments. A script that calls this needs the
+    stays there, and what it needs comes as arguments. A Ctrl-C is answered here alone, and it
+    or a seed's failure ends the other seeds at once. A script that calls this needs the
     ``if __name__ == "__main__"`` guard that spawn asks for."""
     if workers is not None and workers < 1:
         raise ValueError(f"workers must be at least 1, got {workers}")
@@ -196,8 +197,8 @@ def study(
     jobs = [
         (s, precision, root / f"{precision}-{s}", overrides, mutant_name, stop_when_solved) for s in seeds
     ]
-    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
-        return list(pool.map(_train_and_score_here, *zip(*jobs, strict=True)))
+    with spawned(workers, [(_train_and_score_here, job) for job in jobs]) as futures:
+        return [f.result() for f in futures]  # a seed's failure or a Ctrl-C ends the others now
 
 
 def median_best(scores: list[SeedScore]) -> float:
@@ -269,4 +270,8 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    try:
+        main()
+    except KeyboardInterrupt:  # study has already ended the seeds' workers
+        print("interrupted: the seeds in training were ended (their runs were in a temporary folder)", file=sys.stderr)
+        sys.exit(130)

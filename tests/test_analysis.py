@@ -880,7 +880,7 @@ def test_a_ctrl_c_while_workers_are_spawned_is_raised_once_they_all_are():
     (a worker the parent could not end). It is now recorded and raised after the window."""
     import signal
 
-    from analysis.evaluate import _ctrl_c_held
+    from analysis.workers import _ctrl_c_held
 
     idle = threading.Event()
     other = threading.Thread(target=idle.wait, daemon=True)  # SIGINT not blocked in this one

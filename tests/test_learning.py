@@ -109,3 +109,50 @@ def test_scoring_checkpoints_mid_run_leaves_the_run_as_it_was(tmp_path, monkeypa
         0, "fp32", tmp_path / "four", (*overrides, "env.num_envs=4"), stop_when_solved=True
     )
     assert four.stopped_at_step == 2_504 and sorted(four.by_step) == [2_500]
+
+
+def test_a_ctrl_c_ends_the_learning_checks_seeds_at_once_with_no_traceback_of_theirs():
+    """Audit: a Ctrl-C reaches the whole process group. Each spawned seed printed a traceback of
+    its own, and the pool then waited for the seeds still training. Now the parent alone answers
+    it, ends its workers, and exits 130 with one line."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    repo = Path(__file__).resolve().parents[1]
+    cmd = [sys.executable, "-m", "bench.learning", "--seeds", "0-1", "--precision", "fp32"]
+    proc = subprocess.Popen(cmd, cwd=repo, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)  # fmt: skip
+    try:
+        deadline = time.monotonic() + 120
+        while len(_children(proc.pid)) < 2 and time.monotonic() < deadline:
+            time.sleep(0.2)
+        workers = _children(proc.pid)
+        assert len(workers) >= 2, "the seeds' workers never started"
+        time.sleep(8)  # in training by now: a whole seed takes minutes
+        os.killpg(proc.pid, signal.SIGINT)  # as the terminal sends it: to every process
+        t = time.monotonic()
+        _, err = proc.communicate(timeout=60)
+        ended_s = time.monotonic() - t
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    assert proc.returncode == 130, err
+    assert "Traceback" not in err and "KeyboardInterrupt" not in err, err
+    assert "interrupted" in err
+    assert ended_s < 30, f"{ended_s:.0f} s: the pool waited for the seeds' training"
+    deadline = time.monotonic() + 10  # ended ones are reaped as their parent exits
+    while [p for p in workers if Path(f"/proc/{p}").exists()] and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert not [p for p in workers if Path(f"/proc/{p}").exists()], "a seed's worker outlived the check"
+
+
+def _children(pid: int) -> list[int]:
+    """The process's children (Linux's /proc), the spawned workers among them."""
+    out = []
+    for task in Path(f"/proc/{pid}/task").glob("*"):
+        text = (task / "children").read_text() if (task / "children").exists() else ""
+        out += [int(c) for c in text.split()]
+    return out
