@@ -59,3 +59,24 @@ def newest_within(seed_rows: list[dict], by: str, budget: float) -> dict | None:
         return None
     within = [r for r in seed_rows if r[column] * scale <= budget * (1 + 1e-9)]
     return max(within, key=lambda r: (r[column], r["checkpoint_step"])) if within else None
+
+
+def lives_across_games(games: Iterable[str]) -> str:
+    """Why a table by training lives does not line up several games ('' for one game): a life
+    is another thing in each, and a training "life" of a game without lives is a whole game."""
+    from dqn_core.games import game
+
+    names = sorted(set(games))
+    if len(names) <= 1:
+        return ""
+    without = []
+    for name in names:
+        try:
+            if not game(name).has_lives:
+                without.append(name)
+        except (ValueError, RuntimeError):  # not a game of the installed ALE: nothing to say of it
+            continue
+    text = f"Training lives across {len(names)} games ({', '.join(names)}): a life is another thing in each"
+    if without:
+        text += f", and in {', '.join(without)} (no lives) a training life is a whole game"
+    return f"{text}. The table by agent steps lines the games up."

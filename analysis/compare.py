@@ -527,6 +527,8 @@ def compare(
     improved, left_out = listed_pairs(improvement(summary, experiments), chosen, pairs is not None)
     literature = against_literature(summary, experiments)
     md_matched = markdown_matched(matched, experiments, by, stat)
+    if by == "lives" and not one_game:
+        md_matched = f"{budgets_of.lives_across_games(game_of.values())}\n\n{md_matched}"
     md_lit = markdown_literature(literature)
     out = results_root / "compare"
     write_all(out, f"by-{by}", matched, md_matched)

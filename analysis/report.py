@@ -35,7 +35,7 @@ import pyarrow.parquet as pq
 
 from analysis import plots, tables
 from analysis import scores as reference_scores
-from analysis.budgets import UNITS
+from analysis.budgets import UNITS, lives_across_games
 from analysis.budgets import label as _budget_text
 from analysis.budgets import labels as budget_labels
 from analysis.compare import absent_note
@@ -347,10 +347,14 @@ def _budget_order(name: str, several_games: bool = False) -> tuple[int, str]:
     return (order.index(name) if name in order else len(order), name)
 
 
-def _several_games(summary: pa.Table, experiments: list[str]) -> bool:
+def _games(summary: pa.Table, experiments: list[str]) -> set[str]:
     mine = set(experiments)
     rows = zip(summary["experiment"].to_pylist(), summary["game"].to_pylist(), strict=True)
-    return len({g for e, g in rows if e in mine}) > 1
+    return {g for e, g in rows if e in mine}
+
+
+def _several_games(summary: pa.Table, experiments: list[str]) -> bool:
+    return len(_games(summary, experiments)) > 1
 
 
 def _matched(name: str, table: pa.Table, rows: list[int], experiments: list[str], by: str) -> str:
@@ -538,6 +542,8 @@ def _group_section(
         out.append(
             f"<h4>{heading}</h4>" if n == 0 else f'<details class="budget"><summary>{heading}</summary>'
         )
+        if by == "lives" and several:
+            out.append(f'<p class="note">{_e(lives_across_games(_games(summary, members)))}</p>')
         out.append(_matched(name, compare[name], keyed[name], members, by))
         out.append(_details(name, compare[name], keyed[name]))
         if n:

@@ -273,5 +273,5 @@ if __name__ == "__main__":
     try:
         main()
     except KeyboardInterrupt:  # study has already ended the seeds' workers
-        print("interrupted: the seeds in training were ended (their runs were in a temporary folder)", file=sys.stderr)
+        print("interrupted: the seeds in training were ended (their runs were temporary)", file=sys.stderr)
         sys.exit(130)

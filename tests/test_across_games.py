@@ -347,3 +347,16 @@ def test_the_agents_do_not_depend_on_the_order_the_experiments_are_given_in():
     for order in (["a.pong", "a.freeway", "a"], ["a", "a.pong", "a.freeway"], ["a.freeway", "a", "a.pong"]):
         agents = ag.group_agents(summary, order, science)
         assert agents.members == expected and agents.multi_game() == ["a"], order
+
+
+def test_a_table_by_lives_across_games_says_a_life_differs_and_which_games_have_none(results):
+    """Audit: a publish's by-lives table put Freeway's and Pong's training "lives" (whole games:
+    they have no lives) beside Breakout's with no word; the CLI's warning was all."""
+    compare(results, list(REWARDS), "lives", PROTOCOL_ID)
+    md = (results / "compare" / "by-lives.md").read_text()
+    assert "Training lives across 3 games (breakout, freeway, pong)" in md
+    assert "in freeway, pong (no lives) a training life is a whole game" in md
+    compare(results, list(REWARDS), "steps", PROTOCOL_ID)
+    assert "Training lives across" not in (results / "compare" / "by-steps.md").read_text()
+    compare(results, ["solo", "b.breakout"], "lives", PROTOCOL_ID)  # one game: the paper's budget
+    assert "Training lives across" not in (results / "compare" / "by-lives.md").read_text()

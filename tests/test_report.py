@@ -540,14 +540,20 @@ def test_the_open_budget_table_is_steps_across_games_and_lives_for_one_game(game
     """The matched-budget table open on the page is make compare's default BY: agent steps for
     a group of several games (a life is another thing in each), training lives for one game."""
 
+    def html_of(experiments: list[str]) -> str:
+        return report.write_report(games_results, None, experiments).read_text()
+
     def budget_headings(experiments: list[str]) -> list[str]:
-        html = report.write_report(games_results, None, experiments).read_text()
+        html = html_of(experiments)
         return re.findall(r"(<h4>|<summary>)Evaluation reward at matched budgets \(by (\w+)\)", html)
 
     both = budget_headings([])
     assert both[0] == ("<h4>", "steps") and ("<summary>", "lives") in both
     one = budget_headings([AGENT_GAMES["breakout"]])
     assert one[0] == ("<h4>", "lives") and ("<summary>", "steps") in one
+    # the lives table of several games says what a life is in each (pong has none)
+    assert "in pong (no lives) a training life is a whole game" in html_of([])
+    assert "Training lives across" not in html_of([AGENT_GAMES["breakout"]])
 
 
 @pytest.mark.unit
