@@ -99,16 +99,18 @@ def _grid(per: dict[str, dict[int, list[dict]]], by: str) -> list[float]:
     return budgets_of.grid(r[column] * scale for seeds in per.values() for rs in seeds.values() for r in rs)
 
 
-def absent_note(shown: list[float], budget: float, by: str) -> str:
+def absent_note(shown: list[float], budget: float, by: str, texts: dict[float, str] | None = None) -> str:
     """The cell of an experiment with no result at ``budget``, from the budgets where the
     matched table does show it (``shown``; the budgets are every checkpoint, so its newest is
     the last of them): ``-`` where nothing of it was evaluated by then; where something was,
-    why it is not shown there (a run is never carried past its newest checkpoint)."""
+    why it is not shown there (a run is never carried past its newest checkpoint). ``texts``:
+    the table's labels of its budgets, so "trained to" reads as that budget's row does."""
     below = [b for b in shown if b < budget]
     if not below:
         return "-"
     if not any(b > budget for b in shown):
-        return f"- (trained to {_budget_label(max(below), by)})"
+        newest = max(below)
+        return f"- (trained to {(texts or {}).get(newest) or _budget_label(newest, by)})"
     return "- (the seeds evaluated by then stop before it; the others are first evaluated after it)"
 
 
@@ -377,7 +379,7 @@ def markdown_matched(table: pa.Table, experiments: list[str], by: str, stat: str
         for exp in experiments:
             r = next((x for x in rows if x["budget"] == b and x["experiment"] == exp), None)
             shown = [x["budget"] for x in rows if x["experiment"] == exp]
-            cells.append(absent_note(shown, b, by) if r is None else _cell(r, stat))
+            cells.append(absent_note(shown, b, by, texts) if r is None else _cell(r, stat))
         lines.append(f"| {texts[b]} | " + " | ".join(cells) + " |")
     bases = sorted({f"{r['experiment']}: {r['basis']}" for r in rows})
     first, second = ("IQM", "mean") if stat == "iqm" else ("mean", "IQM")

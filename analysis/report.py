@@ -375,7 +375,7 @@ def _matched(name: str, table: pa.Table, rows: list[int], experiments: list[str]
         for exp in shown_exps:
             if exp not in at:  # why, where it has a checkpoint within the budget (make compare's words)
                 mine = [data[i]["budget"] for i in wanted if data[i]["experiment"] == exp]
-                cells.append(f"<td>{_e(absent_note(mine, budget, by))}</td>")
+                cells.append(f"<td>{_e(absent_note(mine, budget, by, texts))}</td>")
                 continue
             i, r = at[exp], data[at[exp]]
             parts = []

@@ -666,6 +666,24 @@ def test_compare_keeps_every_experiments_and_seeds_checkpoints(tmp_path):
 
 
 @pytest.mark.unit
+def test_trained_to_reads_as_the_tables_own_label_of_that_budget():
+    """Audit: a table whose hours budgets need more decimals to stay apart labelled its rows
+    with them, but "- (trained to N)" used the single budget's shorter label (0.500 beside the
+    row labelled 0.5000), so the note named no row of its table."""
+    from analysis.compare import markdown_matched
+
+    def row(exp: str, budget_h: float) -> dict:
+        return {"budget": budget_h, "experiment": exp, "n_seeds": 1, "basis": "episodes (100)",
+                "reward_mean": 1.0, "ci_low": 0.5, "ci_high": 1.5}  # fmt: skip
+
+    a_end_h, later_h = 1800 / 3600, 1800.4 / 3600  # 0.4 s apart: 0.500 both at 3 digits
+    table = pa.Table.from_pylist([row("a", a_end_h), row("b", a_end_h), row("b", later_h)])
+    cells = _md_cells(markdown_matched(table, ["a", "b"], "hours"))
+    assert {label for label, _ in cells} == {"0.5000", "0.5001"}
+    assert cells[("0.5001", "a")] == "- (trained to 0.5000)"
+
+
+@pytest.mark.unit
 def test_keep_and_drop_name_every_experiment_a_publish_would_delete():
     """What KEEP and DROP accept, checked on the earlier publication's mark alone."""
     from analysis.publish import kept_experiments
