@@ -79,4 +79,4 @@ def lives_across_games(games: Iterable[str]) -> str:
     text = f"Training lives across {len(names)} games ({', '.join(names)}): a life is another thing in each"
     if without:
         text += f", and in {', '.join(without)} (no lives) a training life is a whole game"
-    return f"{text}. The table by agent steps lines the games up."
+    return f"{text}. Budgets of agent steps line the games up (BY=steps)."

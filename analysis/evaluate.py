@@ -9,7 +9,6 @@ one core, its own batch of games): the emulator, not the network, is most of the
 from __future__ import annotations
 
 import multiprocessing as mp
-import queue
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -18,7 +17,7 @@ import numpy as np
 import torch
 
 from analysis.protocol import Protocol
-from analysis.workers import raise_if_failed, spawned
+from analysis.workers import gather, spawned
 from dqn_core.envs import env_of
 from dqn_core.networks import build_q_network, place
 from jobs.spec import ExperimentSpec
@@ -149,19 +148,8 @@ def _evaluate_in_workers(
     per_worker = max(1, games // workers)
     work = (spec, model_state, protocol)
     jobs = [(_worker_evaluate, (*work, ids[w::workers], per_worker)) for w in range(workers)]
-    done: list[Episode] = []
     with spawned(workers, jobs, _worker_init, (progress,)) as futures:
-        while len(done) < len(ids):
-            try:
-                ep = progress.get(timeout=0.5)
-            except queue.Empty:
-                raise_if_failed(futures)
-                continue
-            done.append(ep)
-            if on_episode is not None:
-                on_episode(ep)
-        for f in futures:
-            f.result()
+        done = gather(futures, progress, len(ids), on_episode)
     return sorted(done, key=lambda e: e.episode)
 
 

@@ -542,8 +542,10 @@ def _group_section(
         out.append(
             f"<h4>{heading}</h4>" if n == 0 else f'<details class="budget"><summary>{heading}</summary>'
         )
-        if by == "lives" and several:
-            out.append(f'<p class="note">{_e(lives_across_games(_games(summary, members)))}</p>')
+        columns = compare[name]["experiment"].to_pylist()  # a matched table: a row per budget and experiment
+        shown_games = _games(summary, [columns[i] for i in keyed[name]])
+        if by == "lives" and len(shown_games) > 1:  # the games of this table's own columns
+            out.append(f'<p class="note">{_e(lives_across_games(shown_games))}</p>')
         out.append(_matched(name, compare[name], keyed[name], members, by))
         out.append(_details(name, compare[name], keyed[name]))
         if n:

@@ -1,10 +1,10 @@
 """Spawned worker processes that a Ctrl-C or a failure ends at once, with no traceback of theirs.
 
-The evaluation deals episodes to workers, and ``make bench``'s learning check trains seeds in
-them. Both want the same three things: a Ctrl-C at the terminal answered by the parent alone
-(it reaches the whole process group), workers that do not outlive the parent (even a
-``kill -9`` of it), and on a Ctrl-C or a worker's failure the other workers ended now rather
-than after their whole share.
+The evaluation deals episodes to workers, and the learning check (``python -m bench.learning``,
+``tests/test_learning.py``) trains seeds in them. Both want the same three things: a Ctrl-C at
+the terminal answered by the parent alone (it reaches the whole process group), workers that do
+not outlive the parent (even a ``kill -9`` of it), and on a Ctrl-C or a worker's failure the
+other workers ended now rather than after their whole share.
 """
 
 from __future__ import annotations
@@ -13,11 +13,12 @@ import contextlib
 import ctypes
 import multiprocessing as mp
 import os
+import queue
 import signal
 import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
-from concurrent.futures import Future, ProcessPoolExecutor
+from concurrent.futures import FIRST_EXCEPTION, Future, ProcessPoolExecutor, wait
 from typing import Any
 
 PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
@@ -47,6 +48,34 @@ def spawned(
             _end_workers(pool)
         raise
     pool.shutdown()
+
+
+def results(futures: Sequence[Future[Any]]) -> list[Any]:
+    """The jobs' results in order; the first failure raised as it happens, not once the jobs
+    submitted before it have ended (the block then ends the others)."""
+    wait(futures, return_when=FIRST_EXCEPTION)
+    raise_if_failed(futures)
+    return [f.result() for f in futures]
+
+
+def gather(
+    futures: Sequence[Future[Any]], items: Any, expected: int, on_item: Callable[[Any], None] | None = None
+) -> list[Any]:
+    """The ``expected`` items the jobs put on the queue ``items``, as they arrive (``on_item``
+    for each), then each job's result checked. A failure is raised as soon as it is seen, even
+    while other workers keep the queue busy."""
+    got: list[Any] = []
+    while len(got) < expected:
+        raise_if_failed(futures)
+        try:
+            item = items.get(timeout=0.5)
+        except queue.Empty:
+            continue
+        got.append(item)
+        if on_item is not None:
+            on_item(item)
+    results(futures)
+    return got
 
 
 def raise_if_failed(futures: Sequence[Future[Any]]) -> None:

@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from analysis.workers import spawned
+from analysis.workers import results, spawned
 from dqn_core import agent as agent_mod
 from dqn_core import checkpoint as ck
 from dqn_core import machine, trainer
@@ -198,7 +198,7 @@ def study(
         (s, precision, root / f"{precision}-{s}", overrides, mutant_name, stop_when_solved) for s in seeds
     ]
     with spawned(workers, [(_train_and_score_here, job) for job in jobs]) as futures:
-        return [f.result() for f in futures]  # a seed's failure or a Ctrl-C ends the others now
+        return results(futures)  # a seed's failure as it happens: the others are ended
 
 
 def median_best(scores: list[SeedScore]) -> float:

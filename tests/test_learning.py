@@ -150,9 +150,12 @@ def test_a_ctrl_c_ends_the_learning_checks_seeds_at_once_with_no_traceback_of_th
 
 
 def _children(pid: int) -> list[int]:
-    """The process's children (Linux's /proc), the spawned workers among them."""
+    """The process's spawned workers (Linux's /proc; not multiprocessing's resource tracker)."""
     out = []
     for task in Path(f"/proc/{pid}/task").glob("*"):
         text = (task / "children").read_text() if (task / "children").exists() else ""
-        out += [int(c) for c in text.split()]
+        for child in map(int, text.split()):
+            cmdline = Path(f"/proc/{child}/cmdline")
+            if cmdline.exists() and b"spawn_main" in cmdline.read_bytes():
+                out.append(child)
     return out

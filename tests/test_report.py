@@ -557,6 +557,17 @@ def test_the_open_budget_table_is_steps_across_games_and_lives_for_one_game(game
 
 
 @pytest.mark.unit
+def test_the_lives_note_names_the_games_of_the_tables_own_columns(games_results, tmp_path):
+    """Audit: the note took its games from the page's group, so a lives table of the Breakout
+    experiments alone (the last make compare's) was said to be across breakout and pong."""
+    results = tmp_path / "results"
+    shutil.copytree(games_results, results)
+    compare(results, [AGENT_GAMES["breakout"]], "lives", PROTOCOL.protocol_id)
+    html = report.write_report(results, None, list(AGENT_GAMES.values())).read_text()
+    assert 'data-table="by-lives"' in html and "Training lives across" not in html
+
+
+@pytest.mark.unit
 def test_make_report_of_a_publication_never_takes_this_checkouts_runs(tmp_path):
     """With ./runs present, make report RESULTS=<a publication> showed the live runs' status on
     the publication's page; its own runs/ are what it stands for. RUNS given: taken as given."""
