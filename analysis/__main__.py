@@ -222,9 +222,10 @@ def cmd_follow(args: argparse.Namespace) -> int:
     return 0
 
 
-def _protocols_there(results: Path, experiments: list[str]) -> str:
+def _protocols_there(results: Path, experiments: list[str], asked: str = "") -> str:
     """``; evaluated there under EPISODES=2 MAX_EPISODE_STEPS=1000``: the protocols the
-    experiments' rows do have (the evaluation that follows training may use others)."""
+    experiments' rows do have (the evaluation that follows training may use others), other
+    than ``asked`` (naming the one asked as another would read as a mismatch)."""
     import json as _json
 
     import pyarrow.parquet as pq
@@ -237,6 +238,7 @@ def _protocols_there(results: Path, experiments: list[str]) -> str:
                 found.add(f"EPISODES={meta['episodes']} MAX_EPISODE_STEPS={meta['max_episode_steps']}")
             except (OSError, ValueError, KeyError, TypeError):
                 continue
+    found.discard(asked)
     return f"; evaluated there under {' or '.join(sorted(found))}" if found else ""
 
 
@@ -296,7 +298,8 @@ def cmd_compare(args: argparse.Namespace) -> int:
         print(compare(Path(args.results), experiments, args.by, protocol.protocol_id, **options))
     except LookupError as e:
         asked = f"EPISODES={protocol.episodes} MAX_EPISODE_STEPS={protocol.max_episode_steps}"
-        raise UsageError(f"{e} (under {asked}{_protocols_there(Path(args.results), experiments)})") from None
+        there = _protocols_there(Path(args.results), experiments, asked)
+        raise UsageError(f"{e} (under {asked}{there})") from None
     except PairsAcrossGames as e:
         raise UsageError(str(e)) from None
     summary = tables.read(Path(args.results), "summary", protocol.protocol_id)
@@ -539,6 +542,8 @@ def _for_sweep(args: argparse.Namespace) -> int:
     if getattr(args, "exp", "") or getattr(args, "exps", ""):
         raise UsageError("give SWEEP or EXP/EXPS, not both")
     cells = [c for c in found.cells if find_runs(args.runs, c)]  # one without runs: a problem, named
+    if cells and args.fn in (cmd_compare, cmd_report):  # of a sweep in training: what is evaluated
+        cells = _evaluated_cells(found.name, cells, Path(args.results))
     status = 0
     if cells and hasattr(args, "exps"):
         args.exps = " ".join(cells)
@@ -555,6 +560,32 @@ def _for_sweep(args: argparse.Namespace) -> int:
     for problem in found.problems:
         print(f"error: sweep {found.name}: {problem}", file=sys.stderr)
     return max(status, EXIT_FAILED if found.problems else 0)
+
+
+def _evaluated_cells(sweep: str, cells: list[str], results: Path) -> list[str]:
+    """The cells of ``sweep`` with evaluated checkpoints in ``results``: a sweep in training has
+    cells queued or not evaluated yet, left out of its compare and page and named (a compare of
+    the cells evaluated so far is what a user asks for mid-sweep, not an error). None evaluated:
+    a usage error."""
+    from analysis import tables
+
+    def evaluated(cell: str) -> bool:
+        return any(tables.partition_dir(results, "summary", cell, 0).parent.glob("seed=*/*.parquet"))
+
+    done = [c for c in cells if evaluated(c)]
+    waiting = [c for c in cells if c not in done]
+    if not done:
+        raise UsageError(
+            f"SWEEP={sweep}: none of its cells has an evaluated checkpoint in {results}/summary yet "
+            f"(make analyze SWEEP={sweep})"
+        )
+    if waiting:
+        print(
+            f"note: sweep {sweep}: {', '.join(waiting)} not evaluated yet (nothing in {results}/summary): "
+            "left out",
+            file=sys.stderr,
+        )
+    return done
 
 
 def _protocol_args(p: argparse.ArgumentParser) -> None:

@@ -20,6 +20,7 @@ import sys
 import threading
 from pathlib import Path
 
+import pyarrow.parquet as pq
 import pytest
 
 from dqn_core.run_folder import RunFolder
@@ -177,6 +178,44 @@ def test_a_cancelled_or_killed_seed_is_counted_in_the_sweep_table(tmp_path):
 
 
 # -- 1: analyze, compare, publish, and the resubmit that repairs the records -------------------
+@pytest.mark.unit
+def test_compare_and_report_of_a_sweep_in_training_take_its_evaluated_cells_and_name_the_others(
+    tmp_path, capsys
+):
+    """Audit: every cell submitted counted, so a compare of a sweep with a cell queued (nothing
+    evaluated yet: the multi-game sweep for hours) failed, telling the user to analyze it; and
+    it named the protocol asked for as if the rows had another."""
+    from analysis.__main__ import main
+    from analysis.protocol import Protocol
+    from tests.test_analysis import _hand_summary
+
+    runs, results = tmp_path / "runs", tmp_path / "results"
+    hand_sweep(runs)
+    protocol = Protocol(episodes=100, max_episode_steps=3000)
+    for seed in (0, 1):
+        _hand_summary(results, CELLS[0], seed, [1000, 2000], protocol.protocol_id)
+    common = ["--sweep", NAME, "--runs", str(runs), "--results", str(results), "--episodes", "100"]
+    common += ["--max-episode-steps", "3000"]
+    out = cli("analysis", "compare", *common, "--by", "steps")
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert f"note: sweep {NAME}: {CELLS[1]} not evaluated yet" in out.stderr, out.stderr
+    rows = pq.read_table(results / "compare" / "by-steps.parquet").to_pylist()
+    assert {r["experiment"] for r in rows} == {CELLS[0]}
+    page = cli("analysis", "report", *common)
+    assert page.returncode == 0 and f"{CELLS[1]} not evaluated yet" in page.stderr, page.stderr
+    # nothing evaluated at all: one message, exit 2, and the protocol asked is not named as another
+    empty = tmp_path / "empty"
+    common[common.index(str(results))] = str(empty)
+    none = cli("analysis", "compare", *common, "--by", "steps")
+    assert none.returncode == 2 and "none of its cells has an evaluated checkpoint" in none.stderr
+    assert "Traceback" not in none.stderr and not (empty / "compare").exists()
+    # EXPS naming a cell with no rows: still an error, with no other protocol to name
+    argv = ["compare", "--exps", " ".join(CELLS), "--results", str(results), *common[-4:]]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert f"no evaluated checkpoints of {CELLS[1]}" in err and "evaluated there under" not in err, err
+
+
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory) -> Path:
     """Both cells of the sweep trained to their end (600 steps), as a submit leaves them."""
