@@ -109,7 +109,7 @@ compare: venv
 		$(if $(MAX_EPISODE_STEPS),--max-episode-steps "$$MAX_EPISODE_STEPS")
 
 videos: venv
-	@$(PY) -m analysis videos $(RUN_ARGS) --results "$$RESULTS" --episodes "$$EPISODES" \
+	@$(PY) -m analysis videos $(RUN_ARGS) --sweep "$$SWEEP" --results "$$RESULTS" --episodes "$$EPISODES" \
 		$(if $(MAX_EPISODE_STEPS),--max-episode-steps "$$MAX_EPISODE_STEPS")
 
 publish: venv

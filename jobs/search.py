@@ -73,6 +73,9 @@ NOT_SEARCHED = {
     "seed": "SEEDS gives the seeds",
     "resources.budget_steps": "the search sets each trial's budget (its rung)",
     "schedule.total_steps": "the rungs are read from it: give it in OVERRIDES",
+    # the objective is the raw mean reward: across games it would rank games, not settings
+    "env.game": "the trials are scored on raw rewards, which games do not share: one game per search "
+    "(OVERRIDES=env.game=...; SWEEP=env.game=... compares games)",
 }
 FINAL_STATES = ("pruned", "complete", "failed")
 RANGE = re.compile(r"(log:)?\s*([^\s.][^\s]*?)\s*\.\.\s*([^\s]+)")

@@ -64,6 +64,7 @@ REFUSALS = [
     ({"space": "agent=1,2"}, "not a field of the spec"),
     ({"space": "seed=1,2"}, "SPACE seed: not searched"),
     ({"space": "resources.budget_steps=10,20"}, "not searched"),
+    ({"space": "env.game=breakout,pong"}, "SPACE env.game: not searched (the trials are scored on raw"),
     ({"space": "agent.learning_rate=1e-3"}, "one value is no choice"),
     ({"space": "agent.learning_rate=1e-3,0.001"}, "read as one"),
     ({"space": "replay.n_step=1,3 replay.n_step=5,7"}, "the key is given twice"),

@@ -410,3 +410,21 @@ def test_a_game_sweep_with_a_long_name_keeps_each_cells_game_and_one_agent(tmp_p
     (tmp_path / before / "seed-0" / "spec.json").write_text("{}")
     kept = [c.name for c in sw.expand("smoke-ram", grid, [], tmp_path).cells]
     assert kept == [*names[:2], before]
+
+
+@pytest.mark.unit
+@pytest.mark.parametrize("target", ["status", "cancel", "analyze", "videos", "compare", "report", "publish"])
+def test_every_make_target_that_takes_a_sweep_passes_sweep(target):
+    """Audit: make videos SWEEP=<name> left SWEEP out of its command, which then asked for EXP."""
+    import os
+
+    from tests.helpers import ROOT
+
+    makefile = (ROOT / "Makefile").read_text().splitlines()
+    exported = {w for line in makefile if line.startswith("export ") for w in line.split()[1:]}
+    env = {k: v for k, v in os.environ.items() if k not in exported and not k.startswith(("MAKE", "MFLAGS"))}
+    out = subprocess.run(
+        ["make", "-n", target, "SWEEP=some.sweep-x"], cwd=ROOT, capture_output=True, text=True, env=env
+    )
+    (line,) = [ln for ln in out.stdout.splitlines() if " -m jobs " in ln or " -m analysis " in ln]
+    assert '--sweep "$SWEEP"' in line, line
