@@ -353,3 +353,29 @@ def test_a_run_folders_spec_with_a_budget_off_the_games_step_still_reads():
     old = json.loads(ok.to_json())
     old["resources"]["budget_steps"] = 1001
     assert ExperimentSpec.model_validate(old).resources.budget_steps == 1001
+
+
+@pytest.mark.unit
+def test_docs_spec_md_names_every_field_of_the_spec():
+    """Audit: README promises every spec field with its default in docs/spec.md, which lacked
+    env.stack_padding, agent.adam_eps, agent.mlp_hidden_sizes and schedule.log_every_steps.
+    A field counts as named by its dotted path, by its name in a row of its section's, or by
+    its section's ``*`` row."""
+    from pydantic import BaseModel
+
+    from jobs.spec import ExperimentSpec
+    from tests.helpers import ROOT
+
+    doc = (ROOT / "docs" / "spec.md").read_text()
+    rows = doc.splitlines()
+    missing = []
+    for section, field in ExperimentSpec.model_fields.items():
+        model = field.annotation
+        if not (isinstance(model, type) and issubclass(model, BaseModel)):
+            missing += [] if f"`{section}`" in doc else [section]
+            continue
+        for name in model.model_fields:
+            named = f"`{section}.{name}`" in doc or f"`{section}.*`" in doc
+            named = named or any(f"`{section}." in row and f"`{name}`" in row for row in rows)
+            missing += [] if named else [f"{section}.{name}"]
+    assert missing == [], f"docs/spec.md does not name {missing}"
