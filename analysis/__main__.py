@@ -468,7 +468,9 @@ def cmd_report(args: argparse.Namespace) -> int:
         runs = results / "runs"  # a publication's exported weights
     _refresh_compare(results, args)
     try:
-        page = write_report(results, runs, args.exps.split())
+        page = write_report(
+            results, runs, args.exps.split(), not_evaluated=getattr(args, "not_evaluated", None)
+        )
     except LookupError as e:
         raise UsageError(str(e)) from None
     print(f"report: {page} (open it in a browser; no server needed)")
@@ -543,7 +545,8 @@ def _for_sweep(args: argparse.Namespace) -> int:
         raise UsageError("give SWEEP or EXP/EXPS, not both")
     cells = [c for c in found.cells if find_runs(args.runs, c)]  # one without runs: a problem, named
     if cells and args.fn in (cmd_compare, cmd_report):  # of a sweep in training: what is evaluated
-        cells = _evaluated_cells(found.name, cells, Path(args.results))
+        done = _evaluated_cells(found.name, cells, Path(args.results))
+        args.not_evaluated, cells = [c for c in cells if c not in done], done
     status = 0
     if cells and hasattr(args, "exps"):
         args.exps = " ".join(cells)

@@ -124,12 +124,14 @@ def write_report(
     experiments: list[str] | None,
     title: str = DEFAULT_TITLE,
     partial_runs: list[dict[str, Any]] | None = None,
+    not_evaluated: list[str] | None = None,
 ) -> Path:
     """Write ``RESULTS/report/index.html`` (whole, by a rename) and return its path.
 
     ``experiments`` empty or None: every experiment in RESULTS/summary. Raises LookupError (a
     user's mistake; nothing written) when the summary holds none, or not one of them.
-    ``partial_runs``: the runs a publication holds unfinished (None: as its mark says)."""
+    ``partial_runs``: the runs a publication holds unfinished (None: as its mark says).
+    ``not_evaluated``: the cells of the page's sweep with nothing evaluated yet, named first."""
     results_root = Path(results_root)
     summary = tables.read(results_root, "summary")
     known = sorted(set(summary["experiment"].to_pylist())) if summary.num_rows else []
@@ -157,6 +159,7 @@ def write_report(
         f"<h1>{_e(title)}</h1>",
         _meta(runs_root, summary, experiments),
         _partial_banner(results_root, partial_runs),
+        _waiting_banner(not_evaluated or []),
         _nav(groups, [] if games is None else games.agents),
     ]
     shown: dict[str, set[int]] = {}
@@ -764,6 +767,18 @@ def _partial_banner(results_root: Path, partial: list[dict[str, Any]] | None) ->
     )
 
 
+def _waiting_banner(cells: list[str]) -> str:
+    """A sweep in training: its cells with nothing evaluated are not on the page (no table or
+    aggregate has them yet), and the page says which, so a game missing is never missed."""
+    if not cells:
+        return ""
+    return (
+        f'<div class="partial" data-waiting="{len(cells)}"><b>Not on this page yet:</b> '
+        f"{_e(', '.join(cells))}: nothing of {'it' if len(cells) == 1 else 'them'} evaluated yet "
+        "(queued or training); every table and aggregate here is without them.</div>"
+    )
+
+
 def _evaluated(exp: str, summary: pa.Table) -> str:
     """The newest evaluated checkpoint of each seed (of each protocol), from RESULTS/summary."""
     rows = [r for r in summary.to_pylist() if r["experiment"] == exp]
@@ -954,12 +969,21 @@ def _agent_section(
     if aggregate is not None and mine:
         top = agg[mine[0]]["budget_steps"]
         out.append(f"<h4>Human-normalised score over games at {top:,} agent steps</h4>")
-        out.append(_aggregate_table(aggregate, [i for i in mine if agg[i]["budget_steps"] == top]))
+        there = [i for i in mine if agg[i]["budget_steps"] == top]
+        out.append(_aggregate_table(aggregate, there))
         out.append(
             '<p class="note">Each statistic over games x seeds [95% stratified bootstrap CI; none where '
-            "no game has 2 seeds]; optimality gap: lower is better. over: own = every game the agent "
-            "has, shared = the games every agent compared has.</p>"
+            "no game has 2 seeds]; optimality gap: lower is better. over: own = every game of the agent "
+            "with a seed trained that far, shared = the games every agent compared has.</p>"
         )
+        own = next((agg[i] for i in there if agg[i]["over"] == "own"), None)
+        aggregated = set(own["games"].split(",")) if own else set(member)
+        later = sorted(set(member) - aggregated - set(unscored))
+        if later:  # a sweep still training: the aggregate is of fewer games than the agent has
+            out.append(
+                f'<p class="note">Not in the aggregate at {top:,} agent steps (no seed of theirs trained '
+                f"that far yet): {_e(', '.join(later))}.</p>"
+            )
         out.append(_details("aggregate", aggregate, mine))
     else:
         note = "No aggregate over games (RESULTS/compare/aggregate.parquet): run make compare."

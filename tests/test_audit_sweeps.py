@@ -203,6 +203,8 @@ def test_compare_and_report_of_a_sweep_in_training_take_its_evaluated_cells_and_
     assert {r["experiment"] for r in rows} == {CELLS[0]}
     page = cli("analysis", "report", *common)
     assert page.returncode == 0 and f"{CELLS[1]} not evaluated yet" in page.stderr, page.stderr
+    html = (results / "report" / "index.html").read_text()
+    assert f"<b>Not on this page yet:</b> {CELLS[1]}: nothing of it evaluated yet" in html
     # nothing evaluated at all: one message, exit 2, and the protocol asked is not named as another
     empty = tmp_path / "empty"
     common[common.index(str(results))] = str(empty)

@@ -341,6 +341,38 @@ AGENT_GAMES = {"breakout": f"{AGENT}.breakout", "pong": f"{AGENT}.pong"}  # a sw
 REWARDS = {"breakout": (0, 12), "pong": (-21, -12)}  # episode rewards drawn in [low, high + 4 k)
 
 
+def _summary_rows(root: Path, exp: str, game: str, seed: int, steps: tuple[int, ...], rng) -> None:
+    """One seed's summary rows of ``exp`` (a cell of ``game``) at ``steps``, rewards drawn in
+    [0, 12 + 4 k) at its k-th checkpoint."""
+    for k, step in enumerate(steps):
+        keys = {
+            "checkpoint_step": step, "checkpoint_frames": 4 * step, "training_lives": 5 * (k + 1),
+            "train_wall_s": 600.0 * (k + 1), "checkpoint_sha256": f"{exp}{seed}{k}".ljust(64, "0"),
+            "protocol_id": PROTOCOL.protocol_id, "spec_digest": f"digest-{exp}", "game": game,
+        }  # fmt: skip
+        rewards = rng.integers(0, 12 + 4 * k, PROTOCOL.episodes).astype(float)
+        episodes = pa.table({"reward": rewards, "truncated": np.zeros(PROTOCOL.episodes, bool)})
+        path = tables.partition_dir(root, "summary", exp, seed) / tables.file_name(step, PROTOCOL.protocol_id)
+        tables.write_once(summary_table(keys, episodes, PROTOCOL, {"agent": {"exp": AGENT}}), path)
+
+
+@pytest.mark.unit
+def test_a_game_not_yet_trained_to_the_aggregates_budget_is_named_beside_it(tmp_path):
+    """Audit: mid-sweep, the aggregate at the newest budget was over the games trained that far,
+    and the page called it "every game the agent has" with no word of the game left out."""
+    rng = np.random.default_rng(2)
+    cells = {game: f"{AGENT}.{game}" for game in ("breakout", "pong", "freeway")}
+    for game, exp in cells.items():
+        for seed in (0, 1):
+            _summary_rows(tmp_path, exp, game, seed, (1000,) if game == "freeway" else (1000, 2000), rng)
+    compare(tmp_path, list(cells.values()), "steps", PROTOCOL.protocol_id)
+    html = report.write_report(tmp_path, None, list(cells.values())).read_text()
+    assert "Human-normalised score over games at 2,000 agent steps" in html
+    assert (
+        "Not in the aggregate at 2,000 agent steps (no seed of theirs trained that far yet): freeway." in html
+    )
+
+
 def _games_results(root: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """One agent on two games x 2 seeds, two checkpoints each: summary rows with their game
     (analysis.tables), compare's tables by every budget (with those across games), a best
