@@ -662,12 +662,20 @@ class Runs(Backend):
                 return None  # not evaluated yet (tables appear whole: absent, never half)
         return sum(means) / len(means)
 
+    def cancelled(self, cfg: Config) -> bool:
+        """``make cancel SWEEP=<search>`` marked it, maybe during this pass: the pass submits
+        and waits for nothing more (the cancel waits for it; make search again resubmits what
+        the pass left, as it does for a run stopped or killed)."""
+        return (folder_of(self.runs_root, cfg.search) / CANCELLED_MARK).exists()
+
     def train(self, cfg: Config, trial: dict, rung: int) -> list[str]:
 
         todo_specs, todo_runs = [], []
         for spec in self.specs(cfg, trial, rung):
+            if self.cancelled(cfg):
+                return []
             run = RunFolder.of(self.runs_root, spec.name, spec.seed)
-            if self._live(run):
+            if self._live(run, cfg):
                 continue  # queued or training: it goes on
             if self.automatic and ledger.cancelled(ledger.read(run.ledger)):
                 continue  # make cancel stopped it: make search again resumes it, nothing else
@@ -678,7 +686,7 @@ class Runs(Backend):
                 continue
             todo_specs.append(spec)
             todo_runs.append(run)
-        if not todo_specs:
+        if not todo_specs or self.cancelled(cfg):
             return []
         record = variant_record(cfg, trial)
         slots = cfg.max_running * len(cfg.seeds) if cfg.cluster == "local" else None
@@ -688,7 +696,7 @@ class Runs(Backend):
         )  # fmt: skip
         return [f"seed {s.spec.seed} as {cfg.cluster} job {s.job.job_id}" for s in submitted]
 
-    def _live(self, run: RunFolder) -> bool:
+    def _live(self, run: RunFolder, cfg: Config) -> bool:
         """Whether the run's attempt is queued or training. One alive at the steps it was asked
         for is ending (its last checkpoint written, the evaluation that decided this started
         from it): waited for, up to ``ENDING_WAIT_S``, so that a promotion's submission is not
@@ -697,7 +705,7 @@ class Runs(Backend):
         while run_live_state(run, job_info(run)) is not None:
             if newest_step(run) < _asked_steps(run):
                 return True
-            if time.monotonic() > deadline:
+            if time.monotonic() > deadline or self.cancelled(cfg):
                 self.waited.add(run.root)
                 return True
             time.sleep(ENDING_POLL_S)
@@ -707,6 +715,8 @@ class Runs(Backend):
 
         out = []
         for spec, run in zip(self.specs(cfg, trial, rung), self._runs(cfg, trial), strict=True):
+            if self.cancelled(cfg):
+                break
             record = follow.record_of(run)
             if record is None or run_live_state(run, job_info(run)) is not None:
                 continue

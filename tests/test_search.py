@@ -829,3 +829,32 @@ def test_make_search_wait_ends_when_nothing_left_would_decide_the_search(tmp_pat
     err = capsys.readouterr().err
     said = "search cartpole.search-lr stalled: nothing runs that would decide it (trials waiting: 0)"
     assert said in err, err
+
+
+@pytest.mark.unit
+def test_a_cancel_during_a_pass_ends_its_wait_for_an_ending_run_and_its_submissions(tmp_path, monkeypatch):
+    """Review: a pass waits up to ENDING_WAIT_S for each run at its rung to end before its
+    promotion is submitted, and make cancel waited for that pass: minutes. The pass now sees
+    the cancel's mark, stops waiting and submits nothing more (make search again resubmits)."""
+    import threading
+
+    folder, cfg = _search(tmp_path)
+    runs = s.Runs(tmp_path / "runs", automatic=True)
+    trial = {"number": 0, "variant": "cartpole.search-lr.t0", "overrides": []}
+    run = tmp_path / "runs" / trial["variant"] / "seed-0"
+    run.mkdir(parents=True)
+    monkeypatch.setattr(s, "run_live_state", lambda run, info: "running")  # at its rung, ending
+    monkeypatch.setattr(s, "newest_step", lambda run: 100)
+    monkeypatch.setattr(s, "_asked_steps", lambda run: 100)
+    monkeypatch.setattr(s, "ENDING_POLL_S", 0.05)
+
+    def no_submit(*args, **kwargs):
+        raise AssertionError("submitted after the cancel")
+
+    monkeypatch.setattr(s.sub, "submit", no_submit)
+    marker = threading.Timer(0.5, lambda: (folder / s.CANCELLED_MARK).write_text("make cancel\n"))
+    marker.start()
+    t = time.monotonic()
+    assert runs.train(cfg, trial, 200) == []
+    assert time.monotonic() - t < 10, "it waited for the run as if nobody had cancelled"
+    assert runs.evaluate(cfg, trial, 100) == []
