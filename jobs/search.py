@@ -67,6 +67,10 @@ POLL_S = 5.0  # WAIT=1: how often the submitting process decides
 PASSES = 3  # decision passes in one decide() while the trials keep changing
 ENDING_WAIT_S = 120.0  # for an attempt at its budget to end before its promotion is submitted
 ENDING_POLL_S = 2.0
+# a run still ending after ENDING_WAIT_S: the evaluation that decided watches it this long more,
+# and decides again once it has ended (its promotion would otherwise wait for another decision)
+ENDING_WATCH_S = 1800.0
+ENDING_WATCH_POLL_S = 10.0
 CANCELLED_MARK = "cancelled"  # RUNS/<search>/cancelled: make cancel SWEEP=<search> stopped it
 NOT_SEARCHED = {
     "name": "the name is the experiment's",
@@ -553,6 +557,24 @@ def _open_decide_lock(folder: Path) -> int:
     return os.open(folder / ".decide.lock", os.O_RDWR | os.O_CREAT, 0o644)
 
 
+def decide_once_ended(folder: Path, backend: Runs, say: Callable[[str], None] = print) -> bool:
+    """Decide again once the runs a pass waited for in vain have ended. A run at its rung still
+    ending after ENDING_WAIT_S (a slow teardown: SLURM's epilog, a large replay written out)
+    leaves its trial's promotion unsubmitted, and where no other evaluation comes to decide,
+    to nobody (status: "stalled"). The evaluation that decided watches those runs, up to
+    ENDING_WATCH_S, while the search is not cancelled; returns whether it decided again."""
+    pending = dict(backend.waited)
+    deadline = time.monotonic() + ENDING_WATCH_S
+    while pending:
+        if (folder / CANCELLED_MARK).exists() or time.monotonic() > deadline:
+            return False
+        time.sleep(ENDING_WATCH_POLL_S)
+        pending = {k: run for k, run in pending.items() if run_live_state(run, job_info(run)) is not None}
+    backend.waited.clear()
+    decide(folder, backend, say)
+    return True
+
+
 def wait_for_decision(folder: Path, say: Callable[[str], None] = print) -> None:
     """Return once no decision pass runs on the search in ``folder``: a cancel, once it has
     marked the search, waits for a pass already past its check of the mark, so that what that
@@ -604,7 +626,8 @@ class Runs(Backend):
     def __init__(self, runs_root: Path, automatic: bool = False):
         self.runs_root = Path(runs_root)
         self.automatic = automatic
-        self.waited: set[Path] = set()  # runs waited for once to end (ENDING_WAIT_S), not again
+        # runs waited for once to end (ENDING_WAIT_S), not again in this process: decide_once_ended
+        self.waited: dict[Path, RunFolder] = {}
 
     def specs(self, cfg: Config, trial: dict, rung: int) -> list[ExperimentSpec]:
         out = []
@@ -706,7 +729,7 @@ class Runs(Backend):
             if newest_step(run) < _asked_steps(run):
                 return True
             if time.monotonic() > deadline or self.cancelled(cfg):
-                self.waited.add(run.root)
+                self.waited[run.root] = run
                 return True
             time.sleep(ENDING_POLL_S)
         return False

@@ -132,13 +132,23 @@ def main(argv: list[str]) -> int:
 
     t0 = time.monotonic()
     for attempt in range(DECIDE_TRIES):
+        backend = search.Runs(Path(args.runs), automatic=True)
         try:
-            search.decide(folder, search.Runs(Path(args.runs), automatic=True), say=_say)
+            search.decide(folder, backend, say=_say)
         except Exception as e:  # else the next decision (or make search again) makes it
             print(f"trial evaluation: the decision failed ({attempt + 1}/{DECIDE_TRIES}): {e!r}", flush=True)
             time.sleep(DECIDE_RETRY_S * (attempt + 1))
             continue
         print(f"trial evaluation: decided in {time.monotonic() - t0:.1f} s", flush=True)
+        if backend.waited:  # a promotion left for runs still ending: decided once they have
+            names = ", ".join(f"{r.experiment} seed {r.seed}" for r in backend.waited.values())
+            print(f"trial evaluation: {names} still ending; deciding again once ended", flush=True)
+            try:
+                again = search.decide_once_ended(folder, backend, say=_say)
+            except Exception as e:
+                print(f"trial evaluation: the decision after they ended failed: {e!r}", flush=True)
+                return 0
+            print(f"trial evaluation: {'decided again' if again else 'they did not end in time'}", flush=True)
         return 0
     print("trial evaluation: no decision made; make status SEARCH=... says what waits", flush=True)
     return 0

@@ -858,3 +858,56 @@ def test_a_cancel_during_a_pass_ends_its_wait_for_an_ending_run_and_its_submissi
     assert runs.train(cfg, trial, 200) == []
     assert time.monotonic() - t < 10, "it waited for the run as if nobody had cancelled"
     assert runs.evaluate(cfg, trial, 100) == []
+
+
+@pytest.mark.unit
+def test_a_run_still_ending_after_the_wait_is_watched_and_its_trial_decided_once_it_ends(
+    tmp_path, monkeypatch
+):
+    """Review: a run at its rung that took over ENDING_WAIT_S to end left its trial's promotion
+    unsubmitted, and with no other evaluation to come, the search stalled until make search.
+    The evaluation that decided now watches it and decides again once it has ended."""
+    from dqn_core.run_folder import RunFolder
+
+    folder, _ = _search(tmp_path)
+    backend = s.Runs(tmp_path / "runs", automatic=True)
+    run = RunFolder.of(tmp_path / "runs", "cartpole.search-lr.t0", 0)
+    polls = iter(["running", "running", None])
+    monkeypatch.setattr(s, "run_live_state", lambda r, info: next(polls))
+    monkeypatch.setattr(s, "ENDING_WATCH_POLL_S", 0.01)
+    decided: list[Path] = []
+    monkeypatch.setattr(s, "decide", lambda f, b, say=print: decided.append(f))
+    backend.waited[run.root] = run
+    assert s.decide_once_ended(folder, backend) is True
+    assert decided == [folder] and backend.waited == {}  # waited for again, in full, if it must
+    # cancelled meanwhile: it stops watching and decides nothing
+    backend.waited[run.root] = run
+    monkeypatch.setattr(s, "run_live_state", lambda r, info: "running")
+    (folder / s.CANCELLED_MARK).write_text("make cancel\n")
+    assert s.decide_once_ended(folder, backend) is False and decided == [folder]
+    # never ends: given up after ENDING_WATCH_S (status then says stalled)
+    (folder / s.CANCELLED_MARK).unlink()
+    monkeypatch.setattr(s, "ENDING_WATCH_S", 0.05)
+    assert s.decide_once_ended(folder, backend) is False and decided == [folder]
+
+
+@pytest.mark.unit
+def test_the_trial_evaluation_decides_again_once_a_run_it_waited_for_in_vain_has_ended(
+    tmp_path, monkeypatch, capsys
+):
+    from dqn_core.run_folder import RunFolder
+    from jobs import trial_evaluation as te
+
+    folder, run = _trial_run(tmp_path, rung_reached=True)
+
+    def decide_leaving_one_ending(f, backend, say):
+        backend.waited[run] = RunFolder(run)
+
+    watched = []
+    monkeypatch.setattr(s, "decide", decide_leaving_one_ending)
+    monkeypatch.setattr(s, "decide_once_ended", lambda f, backend, say: watched.append(f) or True)
+    assert te.main(_wrapper(folder, [sys.executable, "-c", "pass"])) == 0
+    assert watched == [folder]
+    out = capsys.readouterr().out
+    assert "cartpole.search-lr.t0 seed 0 still ending; deciding again once ended" in out
+    assert "trial evaluation: decided again" in out
