@@ -14,6 +14,15 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 
 
+def user_shell_env() -> dict[str, str]:
+    """The environment of a user's shell, for a test that runs make: under make test the
+    Makefile's exported variables (RUNS among them) are in the environment, where their origin
+    is no longer the Makefile's default, and make's own variables would pass its flags on."""
+    makefile = (ROOT / "Makefile").read_text().splitlines()
+    exported = {w for line in makefile if line.startswith("export ") for w in line.split()[1:]}
+    return {k: v for k, v in os.environ.items() if k not in exported and not k.startswith(("MAKE", "MFLAGS"))}
+
+
 def make(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
     env = {k: v for k, v in os.environ.items() if not k.startswith("MAKE")}
     return subprocess.run(

@@ -25,7 +25,7 @@ from analysis.protocol import Protocol
 from dqn_core.run_folder import RunFolder
 from jobs.status import run_status
 from tests.conftest import small_spec
-from tests.helpers import ROOT
+from tests.helpers import ROOT, user_shell_env
 
 PROTOCOL = Protocol(episodes=8, max_episode_steps=3_000)
 EXPS = ["exp-a", "exp-b.lr1e-3"]  # exp-b.lr1e-3: a sweep's variant (its run folder says so)
@@ -611,11 +611,7 @@ def test_make_report_of_a_publication_never_takes_this_checkouts_runs(tmp_path):
     (tmp_path / "pub").mkdir()
     (tmp_path / "pub" / report.PUBLICATION_MARKER).write_text("{}")
 
-    # as a user's shell runs it: under make test the Makefile's exported variables (RUNS among
-    # them) are in the environment, where their origin is no longer the Makefile's default
-    makefile = (ROOT / "Makefile").read_text().splitlines()
-    exported = {w for line in makefile if line.startswith("export ") for w in line.split()[1:]}
-    env = {k: v for k, v in os.environ.items() if k not in exported and not k.startswith(("MAKE", "MFLAGS"))}
+    env = user_shell_env()  # as a user's shell runs it
 
     def runs_passed(*given: str) -> str:
         out = subprocess.run(

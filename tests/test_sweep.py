@@ -416,15 +416,14 @@ def test_a_game_sweep_with_a_long_name_keeps_each_cells_game_and_one_agent(tmp_p
 @pytest.mark.parametrize("target", ["status", "cancel", "analyze", "videos", "compare", "report", "publish"])
 def test_every_make_target_that_takes_a_sweep_passes_sweep(target):
     """Audit: make videos SWEEP=<name> left SWEEP out of its command, which then asked for EXP."""
-    import os
+    from tests.helpers import ROOT, user_shell_env
 
-    from tests.helpers import ROOT
-
-    makefile = (ROOT / "Makefile").read_text().splitlines()
-    exported = {w for line in makefile if line.startswith("export ") for w in line.split()[1:]}
-    env = {k: v for k, v in os.environ.items() if k not in exported and not k.startswith(("MAKE", "MFLAGS"))}
     out = subprocess.run(
-        ["make", "-n", target, "SWEEP=some.sweep-x"], cwd=ROOT, capture_output=True, text=True, env=env
+        ["make", "-n", target, "SWEEP=some.sweep-x"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        env=user_shell_env(),
     )
     (line,) = [ln for ln in out.stdout.splitlines() if " -m jobs " in ln or " -m analysis " in ln]
     assert '--sweep "$SWEEP"' in line, line
