@@ -728,7 +728,9 @@ class Runs(Backend):
         while run_live_state(run, job_info(run)) is not None:
             if newest_step(run) < _asked_steps(run):
                 return True
-            if time.monotonic() > deadline or self.cancelled(cfg):
+            if self.cancelled(cfg):
+                return True  # nothing more is submitted: no wait, and nothing to watch
+            if time.monotonic() > deadline:
                 self.waited[run.root] = run
                 return True
             time.sleep(ENDING_POLL_S)
