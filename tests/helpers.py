@@ -97,14 +97,20 @@ def processes_under(folder: Path) -> dict[int, str]:
     return out
 
 
-def kill_processes_under(folder: Path) -> None:
-    """SIGKILL, by PID, what :func:`processes_under` finds: a failed test leaves no training."""
+def kill_processes_under(folder: Path, timeout_s: float = 30.0) -> None:
+    """SIGKILL, by PID, what :func:`processes_under` finds, pass after pass until a pass finds
+    none: a process forked after a pass listed /proc (a controller starting an evaluation) is
+    caught by the next, as a user's ``kill -9`` of everything would have to. A failed test
+    leaves no training."""
     import contextlib
     import signal
 
-    for pid in processes_under(folder):
-        with contextlib.suppress(ProcessLookupError):
-            os.kill(pid, signal.SIGKILL)
+    deadline = time.monotonic() + timeout_s
+    while (found := processes_under(folder)) and time.monotonic() < deadline:
+        for pid in found:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
+        time.sleep(0.05)
 
 
 def untrained_run(runs: Path, spec, steps: tuple[int, ...], lives_per_step: int = 0):
