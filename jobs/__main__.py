@@ -342,12 +342,12 @@ def _debug_result(job):
 
 def _killed_attempt(s) -> str | None:
     """How a local job's last attempt ended when it started and never recorded its end: killed,
-    by the signal its watcher wrote into the log (jobs.job), e.g. "attempt 1 (pid 42) was
+    by the signal its controller wrote into the log (jobs.local_controller), e.g. "attempt 1 (pid 42) was
     killed by SIGKILL"; None when the ledger shows no such attempt."""
     import time
 
     from jobs import ledger
-    from jobs.job import KILLED_LINE
+    from jobs.local_controller import KILLED_LINE
 
     records = ledger.read(s.run.ledger)
     starts = [r for r in records if r.get("event") == "start" and r.get("job_id") == str(s.job.job_id)]
@@ -357,7 +357,7 @@ def _killed_attempt(s) -> str | None:
     if any(r.get("event") == "end" and r.get("attempt") == last.get("attempt") for r in records):
         return None
     pid, how = last.get("pid"), "killed by a signal it could not catch (kill -9, the OOM killer)"
-    deadline = time.monotonic() + 5  # the watcher writes within milliseconds of the death
+    deadline = time.monotonic() + 5  # the controller writes it as it reaps the attempt
     while time.monotonic() < deadline:
         try:
             text = Path(s.job.paths.stderr).read_text(errors="replace")
@@ -635,15 +635,20 @@ def _cancel_runs(selected: list) -> None:
             if all(ended(root) for root in [*local, *slurm]):
                 break
         time.sleep(0.5)
-    for root in local:
-        if not alive(root):
-            continue
+    killed = [root for root in local if alive(root)]
+    for root in killed:
         if root in controllers and same_process(*controllers[root]):  # its controller kills its tasks
             follow.signal_process(*controllers[root], _signal.SIGINT)
         else:
             for pid, ticks, _ in alive(root):
                 follow.signal_process(pid, ticks, _signal.SIGKILL)
         notes[root].append(f"still running after {CANCEL_WAIT_S:.0f} s: killed")
+    deadline = time.monotonic() + follow.KILL_WAIT_S  # a controller sends SIGKILL 1 s after its SIGINT
+    while any(alive(root) for root in killed) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    for root in killed:
+        for pid, _, what in alive(root):
+            notes[root].append(f"{what} (pid {pid}) still alive {follow.KILL_WAIT_S:.0f} s after the kill")
     for root in slurm:
         if not ended(root):
             notes[root].append(f"still in the queue after {CANCEL_WAIT_S:.0f} s (squeue)")

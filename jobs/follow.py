@@ -196,6 +196,7 @@ def remember(run: RunFolder, entry: dict[str, Any]) -> None:
 
 
 STOP_WAIT_S = 30.0  # for stopped evaluations to end before they are killed
+KILL_WAIT_S = 10.0  # for killed ones to be gone
 
 
 def stop(run: RunFolder) -> list[str]:
@@ -231,6 +232,10 @@ def stop(run: RunFolder) -> list[str]:
         time.sleep(0.2)
     for entry in local:
         signal_process(entry["pid"], entry["start_ticks"], signal.SIGKILL)
+    deadline = time.monotonic() + KILL_WAIT_S  # returned once they are gone: nothing runs on
+    while local and time.monotonic() < deadline:
+        local = [e for e in local if same_process(e["pid"], e["start_ticks"])]
+        time.sleep(0.05)
     return stopped
 
 

@@ -11,7 +11,6 @@ import datetime
 import json
 import logging
 import os
-import re
 import signal
 import subprocess
 import sys
@@ -75,8 +74,6 @@ class TrainingJob:
             env: submitit.JobEnvironment | None = submitit.JobEnvironment()
         except RuntimeError:  # called outside any submitit job (a test, one's own script)
             env = None
-        if env is not None and env.activated() and env.cluster == "local":
-            _log_a_kill_of_this_process()
         run = RunFolder.of(self.runs_root, self.spec.name, self.spec.seed)
         if env is not None and env.activated() and ledger.cancelled(ledger.read(run.ledger), str(env.job_id)):
             log.info("job %s was cancelled (make cancel) before it started: nothing touched", env.job_id)
@@ -213,56 +210,6 @@ class TrainingJob:
     def checkpoint(self, *args: Any, **kwargs: Any) -> submitit.helpers.DelayedSubmission:
         """State lives in the run folder, so the next attempt is just this job again."""
         return submitit.helpers.DelayedSubmission(TrainingJob(self.spec, self.runs_root))
-
-
-# A watcher of a local attempt's process: it waits for the end of a pipe the attempt holds (its
-# end of file is the attempt's end), reads the exit status of the zombie from /proc/PID/stat
-# (field 52) before the controller reaps it, and writes a death by a signal into the job's log.
-_KILL_WATCHER = r"""
-import os, signal, sys, time
-for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP, signal.SIGUSR1, signal.SIGUSR2):
-    signal.signal(s, signal.SIG_IGN)
-pid = int(sys.argv[1])
-os.read(0, 1)
-for _ in range(20000):
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            stat = f.read()
-    except OSError:
-        break
-    fields = stat[stat.rindex(")") + 2 :].split()
-    if fields[0] in ("Z", "X") and len(fields) > 49:
-        status = int(fields[49])
-        if os.WIFSIGNALED(status):
-            sig = signal.Signals(os.WTERMSIG(status)).name
-            print(f"KILLED: the attempt's process {pid} was killed by {sig}", file=sys.stderr, flush=True)
-        break
-    time.sleep(0.0005)
-"""
-KILLED_LINE = re.compile(r"KILLED: the attempt's process (\d+) was killed by (SIG[A-Z0-9]+)")
-_watched: list[int] = []  # the pipe's write end, held open for the life of this process
-
-
-def _log_a_kill_of_this_process() -> None:
-    """A local attempt killed by a signal (``kill -9``, the OOM killer) can record nothing
-    itself, and submitit's local controller keeps the exit status to itself: a small watcher
-    process writes it into the job's log (stderr), where ``WAIT=1`` and ``make logs`` read it."""
-    if _watched:
-        return
-    read_end, write_end = os.pipe()  # not inherited by anything this process starts
-    try:
-        subprocess.Popen(
-            [sys.executable, "-c", _KILL_WATCHER, str(os.getpid())],
-            stdin=read_end,
-            stdout=subprocess.DEVNULL,
-            start_new_session=True,
-        )
-        _watched.append(write_end)
-    except OSError as e:
-        os.close(write_end)
-        log.warning("no watcher for a kill of this attempt: %s", e)
-    finally:
-        os.close(read_end)
 
 
 def _evaluate_what_waits(spec: ExperimentSpec, run: RunFolder, runs_root: str, cluster: str) -> None:

@@ -7,22 +7,43 @@ local run that needs a 7th attempt (image-50k-buffer at 7 steps/s under a 24 h l
 about 22) stopped training for good, its ledger ending on ``timeout``. The job caps its own
 timeouts (``resources.max_timeouts``) and crashes (``resources.max_failures``); this cap only
 ends a job that keeps asking for a requeue past both.
+
+An attempt killed by a signal (``kill -9``, the OOM killer) can record nothing itself, and
+submitit's controller keeps the exit status to itself: this one, the attempt's parent, writes
+the death into the job's log (the task's stderr), where ``WAIT=1`` and ``make logs`` read it.
 """
 
 from __future__ import annotations
 
+import re
+import signal
 import sys
+from collections.abc import Sequence
 from pathlib import Path
 
 MAX_STARTS = 100_000
+KILLED_LINE = re.compile(r"KILLED: the attempt's process (\d+) was killed by (SIG[A-Z0-9]+)")
+
+
+def killed_line(pid: int, returncode: int) -> str:
+    """The line that :data:`KILLED_LINE` reads, for a task that ended with ``returncode`` < 0."""
+    return f"KILLED: the attempt's process {pid} was killed by {signal.Signals(-returncode).name}"
 
 
 def main(argv: list[str]) -> None:
     from submitit.local.local import Controller
 
+    class KillRecording(Controller):
+        def wait(self, freq: int = 24) -> Sequence[int | None]:
+            codes = super().wait(freq)
+            for task, err, code in zip(self.tasks, self.stderrs, codes, strict=False):
+                if code is not None and code < 0:  # reaped here: no watcher can race the reap
+                    print(killed_line(task.pid, code), file=err, flush=True)
+            return codes
+
     if len(argv) != 1:
         raise SystemExit("usage: python -m jobs.local_controller <submitit folder>")
-    Controller(Path(argv[0])).run(max_retry=MAX_STARTS)
+    KillRecording(Path(argv[0])).run(max_retry=MAX_STARTS)
 
 
 if __name__ == "__main__":

@@ -89,12 +89,14 @@ def main(argv: list[str]) -> int:
     run = RunFolder.of(Path(args.runs), args.exp, args.seed)
     folder = Path(args.search_folder)
     stopped: list[int] = []
+    passed: list[int] = []  # the signals passed on to the child
     child: subprocess.Popen | None = None
 
     def stop(signum: int, _frame: object) -> None:
         stopped.append(signum)
         if child is not None:
             child.send_signal(signum)
+            passed.append(signum)
 
     # before the child starts: a cancel at any moment reaches it, or it never starts
     signal.signal(signal.SIGTERM, stop)
@@ -106,6 +108,8 @@ def main(argv: list[str]) -> int:
         stdin=subprocess.DEVNULL,
         start_new_session=args.lowest,  # its own autogroup, lowered; ours keeps normal priority
     )
+    if stopped and not passed:  # came before child was assigned: stop() could not pass it on
+        child.send_signal(stopped[0])
     if args.lowest:
         try:
             follow.remember(run, {"cluster": "local", "pid": child.pid})  # make cancel stops it too

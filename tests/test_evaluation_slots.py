@@ -44,11 +44,14 @@ def test_an_evaluation_takes_every_free_slot_and_waits_without_cpu_while_all_are
     held = [other, _hold(tmp_path, 0), _hold(tmp_path, 2)]
     got: list[int] = []
 
+    cpu_s: list[float] = []
+
     def evaluation() -> None:
+        start = time.thread_time()  # this thread's own CPU: not a GC or a thread of the test's
         with follow.machine_slots(3, tmp_path) as n:
             got.append(n)
+        cpu_s.append(time.thread_time() - start)
 
-    start = time.process_time()
     waiter = threading.Thread(target=evaluation)
     waiter.start()
     time.sleep(0.5)
@@ -56,7 +59,7 @@ def test_an_evaluation_takes_every_free_slot_and_waits_without_cpu_while_all_are
     os.close(held.pop(1))  # one ends (a kill releases its lock the same way)
     waiter.join(timeout=10)
     assert got == [1]
-    assert time.process_time() - start < 0.4  # waiting polled, it did not spin
+    assert cpu_s[0] < 0.2  # waiting polled, it did not spin (a spin takes the 0.5 s it waited)
     for fd in held:
         os.close(fd)
 

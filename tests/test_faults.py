@@ -259,7 +259,7 @@ def test_sigterm_writes_a_full_checkpoint_and_the_run_resumes(tmp_path):
     ends = [r for r in ledger(run) if r["event"] == "end"]
     assert [(r["cause"], r["error"]) for r in ends] == [("preempted", "SIGTERM")], out
     stopped_at = ends[0]["step"]
-    assert stopped_at > 1_300 and stopped_at % 1_000  # a checkpoint off the schedule: at the signal
+    assert stopped_at > 1_300  # at the signal (on the schedule's 1,000s only by chance)
     assert ck.verify(RunFolder(run).checkpoint_dir(stopped_at)).has_replay
 
 

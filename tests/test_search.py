@@ -668,7 +668,7 @@ def test_a_cancelled_trial_evaluation_stops_its_child_and_decides_nothing_at_nor
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     ledger_path = run / "evaluation-jobs.jsonl"
     deadline = time.monotonic() + 30
-    while not ledger_path.exists():
+    while not (ledger_path.exists() and ledger_path.read_text().endswith("\n")):  # created, then written
         assert time.monotonic() < deadline and proc.poll() is None, proc.stdout.read() if proc.poll() else ""
         time.sleep(0.05)
     child = json.loads(ledger_path.read_text().splitlines()[-1])["pid"]
@@ -687,6 +687,34 @@ def test_a_cancelled_trial_evaluation_stops_its_child_and_decides_nothing_at_nor
     while Path(f"/proc/{child}").exists() and "Z" not in Path(f"/proc/{child}/stat").read_text().split()[2]:
         assert time.monotonic() < deadline, "the child outlived the cancel"
         time.sleep(0.05)
+
+
+@pytest.mark.unit
+def test_a_sigterm_while_the_trial_evaluation_starts_its_child_still_reaches_the_child(
+    tmp_path, monkeypatch, capsys
+):
+    """A cancel that comes while the child is being started (after the wrapper's check, before
+    it holds the child) is passed on once it does: the child does not evaluate on unwatched."""
+    import signal
+
+    from jobs import trial_evaluation as te
+
+    real_popen = subprocess.Popen
+
+    def popen_then_sigterm(*args, **kwargs):
+        child = real_popen(*args, **kwargs)
+        os.kill(os.getpid(), signal.SIGTERM)  # its handler runs here, before main holds child
+        return child
+
+    monkeypatch.setattr(te.subprocess, "Popen", popen_then_sigterm)
+    folder, _ = _trial_run(tmp_path, rung_reached=True)
+    try:
+        rc = te.main(_wrapper(folder, [sys.executable, "-c", "import time; time.sleep(30)"]))
+    finally:
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+    assert rc == te.CANCELLED
+    assert "the evaluation ended with 143 (stopped)" in capsys.readouterr().out  # the child's own end
 
 
 @pytest.mark.unit

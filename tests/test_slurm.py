@@ -38,12 +38,13 @@ def _cancel_what_the_test_left(tmp_path):
     would hold the node, and every later test would time out behind it. Only jobs whose
     batch script lies in this test's folder are cancelled."""
     yield
-    for _ in range(10):  # again: a job may submit another (evaluation follows training)
-        out = subprocess.run(["squeue", "-h", "-r", "-o", "%i|%o"], capture_output=True, text=True)
-        mine = [jid for jid, _, script in (line.partition("|") for line in out.stdout.splitlines())
-                if script.startswith(f"{tmp_path}/")]  # fmt: skip
+    for _ in range(60):  # again: a job may submit another (evaluation follows training)
+        out = subprocess.run(["squeue", "-h", "-r", "-o", "%i|%T|%o"], capture_output=True, text=True)
+        rows = [line.split("|", 2) for line in out.stdout.splitlines() if line.count("|") >= 2]
+        mine = [jid for jid, state, script in rows
+                if script.startswith(f"{tmp_path}/") and state != "COMPLETING"]  # fmt: skip
         if out.returncode == 0 and not mine:
-            return
+            return  # a COMPLETING job has ended: SLURM runs its epilog, it holds nothing new
         if mine:
             subprocess.run(["scancel", *mine], check=False)
         time.sleep(1)
