@@ -30,3 +30,16 @@ def _own_evaluation_slots(tmp_path_factory: pytest.TempPathFactory) -> None:
     from analysis.follow import SLOTS_DIR_ENV
 
     os.environ[SLOTS_DIR_ENV] = str(tmp_path_factory.mktemp("evaluation-slots"))
+
+
+@pytest.fixture(autouse=True)
+def _no_process_outlives_its_test(request: pytest.FixtureRequest):
+    """A test that fails mid-way would leave its jobs training for the rest of the run, taking
+    the cores every later test's deadlines count on: what names its tmp_path is killed."""
+    from tests.helpers import kill_processes_under
+
+    # asked for here, before the test: torn down after this fixture, not before
+    folder = request.getfixturevalue("tmp_path") if "tmp_path" in request.fixturenames else None
+    yield
+    if folder is not None:
+        kill_processes_under(folder)

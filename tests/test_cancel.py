@@ -164,12 +164,13 @@ def test_cancel_stops_the_evaluations_and_the_checkpoint_it_caused_is_evaluated_
     # the resubmit's attempt evaluates what waits as it starts, before it trains on (at the
     # lowest CPU priority that evaluation may starve on a busy machine: it is seen started)
     quick = "evaluation.episodes=1 evaluation.max_episode_steps=200"
-    next_checkpoint = run / "checkpoints" / f"step-{(step // 1000 + 1) * 1000:010d}"
     budget = f"resources.budget_steps={(step // 1000 + 1) * 1000}"
     again = jobs_cli("submit", *base, "--follow", "1", "--overrides", f"{LONG} {quick} {budget}")
     assert again.returncode == 0, again.stdout + again.stderr
     wait_for(lambda: bool(evaluating()), 120, "the resubmit's evaluation of what the cancel left")
-    assert not next_checkpoint.exists()  # started by the attempt's start, not by a new checkpoint
+    log = Path(json.loads((run / "job.json").read_text())["logs"]).read_text()
+    said = [line for line in log.splitlines() if "wait for evaluation since the cancel: evaluating" in line]
+    assert said and f"{step}]" in said[-1], log  # started by the attempt's start, for the cancel's
     assert [r["event"] for r in ledger(run)][-2:] == ["submit", "start"]
     cancel = jobs_cli("cancel", "--exp", "smoke-ram", "--runs", str(runs))
     assert cancel.returncode == 0 and "stopped evaluation (pid" in cancel.stdout, cancel.stdout
