@@ -342,10 +342,8 @@ def _debug_result(job):
 
 def _killed_attempt(s) -> str | None:
     """How a local job's last attempt ended when it started and never recorded its end: killed,
-    by the signal its controller wrote into the log (jobs.local_controller), e.g. "attempt 1 (pid 42) was
-    killed by SIGKILL"; None when the ledger shows no such attempt."""
-    import time
-
+    by the signal its controller wrote into the log (jobs.local_controller), e.g. "attempt 1
+    (pid 42) was killed by SIGKILL"; None when the ledger shows no such attempt."""
     from jobs import ledger
     from jobs.local_controller import KILLED_LINE
 
@@ -357,17 +355,13 @@ def _killed_attempt(s) -> str | None:
     if any(r.get("event") == "end" and r.get("attempt") == last.get("attempt") for r in records):
         return None
     pid, how = last.get("pid"), "killed by a signal it could not catch (kill -9, the OOM killer)"
-    deadline = time.monotonic() + 5  # the controller writes it as it reaps the attempt
-    while time.monotonic() < deadline:
-        try:
-            text = Path(s.job.paths.stderr).read_text(errors="replace")
-        except OSError:
-            text = ""
-        found = [m.group(2) for m in KILLED_LINE.finditer(text) if m.group(1) == str(pid)]
-        if found:
-            how = f"killed by {found[-1]}"
-            break
-        time.sleep(0.2)
+    try:  # written by the controller as it reaped the attempt, before it ended
+        text = Path(s.job.paths.stderr).read_text(errors="replace")
+    except OSError:
+        text = ""
+    found = [m.group(2) for m in KILLED_LINE.finditer(text) if m.group(1) == str(pid)]
+    if found:
+        how = f"killed by {found[-1]}"
     return (
         f"attempt {last.get('attempt')} (pid {pid}) was {how}; its newest checkpoint is kept: "
         "submit again to resume (make status)"

@@ -22,12 +22,19 @@ from collections.abc import Sequence
 from pathlib import Path
 
 MAX_STARTS = 100_000
-KILLED_LINE = re.compile(r"KILLED: the attempt's process (\d+) was killed by (SIG[A-Z0-9]+)")
+KILLED_LINE = re.compile(r"KILLED: the job's task \(pid (\d+)\) was killed by (SIG[A-Z0-9]+.*)$", re.M)
+REAP_WAIT_S = 5.0  # for a task this controller killed to be reaped, so its signal is known
 
 
-def killed_line(pid: int, returncode: int) -> str:
-    """The line that :data:`KILLED_LINE` reads, for a task that ended with ``returncode`` < 0."""
-    return f"KILLED: the attempt's process {pid} was killed by {signal.Signals(-returncode).name}"
+def killed_line(pid: int, returncode: int, by_controller: bool = False) -> str:
+    """The line that :data:`KILLED_LINE` reads, for a task that ended with ``returncode`` < 0
+    (an attempt, or a task still waiting for its slot)."""
+    try:
+        name = signal.Signals(-returncode).name
+    except ValueError:  # a real-time signal has no name
+        name = f"SIG{-returncode}"
+    why = " (its controller's kill: a time limit or a cancel)" if by_controller else ""
+    return f"KILLED: the job's task (pid {pid}) was killed by {name}{why}"
 
 
 def main(argv: list[str]) -> None:
@@ -40,6 +47,22 @@ def main(argv: list[str]) -> None:
                 if code is not None and code < 0:  # reaped here: no watcher can race the reap
                     print(killed_line(task.pid, code), file=err, flush=True)
             return codes
+
+        def kill_tasks(self) -> None:
+            """submitit's own kill (SIGINT, then SIGKILL) at a time limit or an interrupted
+            wait (a cancel's SIGINT) reaps nothing: the signal that ended each task is
+            recorded here, in its log, once it is reaped."""
+            tasks = zip(self.tasks, self.stderrs, strict=False)
+            live = [(task, err.name) for task, err in tasks if task.poll() is None]
+            super().kill_tasks()
+            for task, path in live:
+                try:
+                    code = task.wait(REAP_WAIT_S)
+                except Exception:  # not ended in time: nothing known to record
+                    continue
+                if code < 0:
+                    with open(path, "a") as err:
+                        print(killed_line(task.pid, code, by_controller=True), file=err, flush=True)
 
     if len(argv) != 1:
         raise SystemExit("usage: python -m jobs.local_controller <submitit folder>")

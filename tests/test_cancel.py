@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -170,7 +171,7 @@ def test_cancel_stops_the_evaluations_and_the_checkpoint_it_caused_is_evaluated_
     wait_for(lambda: bool(evaluating()), 120, "the resubmit's evaluation of what the cancel left")
     log = Path(json.loads((run / "job.json").read_text())["logs"]).read_text()
     said = [line for line in log.splitlines() if "wait for evaluation since the cancel: evaluating" in line]
-    assert said and f"{step}]" in said[-1], log  # started by the attempt's start, for the cancel's
+    assert said and re.search(rf"[\[ ]{step}\]", said[-1]), log  # by the attempt's start, for the cancel's
     assert [r["event"] for r in ledger(run)][-2:] == ["submit", "start"]
     cancel = jobs_cli("cancel", "--exp", "smoke-ram", "--runs", str(runs))
     assert cancel.returncode == 0 and "stopped evaluation (pid" in cancel.stdout, cancel.stdout

@@ -338,3 +338,30 @@ def test_a_local_job_is_restarted_past_submitits_six_starts(tmp_path):
     job = executor._submit_command(requeue_7_times)
     job._process.wait(timeout=60)
     assert int(count.read_text()) == 8  # 7 requeues and the start that ended it
+
+
+def _controller(folder: Path, command: str, timeout_s: int) -> str:
+    """``python -m jobs.local_controller`` run on ``command`` as submitit's local executor
+    starts it; the task's stderr log, once the controller has ended."""
+    env = {**os.environ, "SUBMITIT_LOCAL_NTASKS": "1", "SUBMITIT_LOCAL_COMMAND": command,
+           "SUBMITIT_LOCAL_TIMEOUT_S": str(timeout_s), "SUBMITIT_LOCAL_SIGNAL_DELAY_S": "0",
+           "SUBMITIT_STDERR_TO_STDOUT": "", "SUBMITIT_LOCAL_WITH_SHELL": ""}  # fmt: skip
+    proc = subprocess.Popen([sys.executable, "-m", "jobs.local_controller", str(folder)], env=env)
+    assert proc.wait(timeout=60) == 0
+    return (folder / f"{proc.pid}_0_log.err").read_text()
+
+
+@pytest.mark.unit
+def test_the_local_controller_records_the_signal_that_killed_its_task(tmp_path):
+    """A task killed by a signal records nothing itself: its controller, the parent that reaps
+    it, writes the signal into its log, for its own kill (a time limit) too."""
+    from jobs.local_controller import KILLED_LINE
+
+    oom = f"{sys.executable} -c 'import os, signal; os.kill(os.getpid(), signal.SIGKILL)'"
+    log = _controller(tmp_path / "a", oom, timeout_s=60)
+    assert [m.group(2) for m in KILLED_LINE.finditer(log)] == ["SIGKILL"], log
+    deaf = "import signal, time; signal.signal(signal.SIGINT, signal.SIG_IGN); time.sleep(60)"
+    deaf = f"{sys.executable} -c '{deaf}'"
+    log = _controller(tmp_path / "b", deaf, timeout_s=2)  # past its limit, deaf to SIGINT: killed
+    found = [m.group(2) for m in KILLED_LINE.finditer(log)]
+    assert found == ["SIGKILL (its controller's kill: a time limit or a cancel)"], log
