@@ -647,7 +647,7 @@ def _cancel_runs(selected: list) -> None:
         if not ended(root):
             notes[root].append(f"still in the queue after {CANCEL_WAIT_S:.0f} s (squeue)")
     with squeue_snapshot():  # after the attempts ended: none starts another evaluation now
-        stopped_by_run = {run.root: follow.stop(run) for run, _ in selected}
+        stopped_by_run = follow.stop([run for run, _ in selected])
     for run, info in selected:
         stopped = stopped_by_run[run.root]
         if stopped:

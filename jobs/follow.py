@@ -199,33 +199,26 @@ STOP_WAIT_S = 30.0  # for stopped evaluations to end before they are killed
 KILL_WAIT_S = 10.0  # for killed ones to be gone
 
 
-def stop(run: RunFolder) -> list[str]:
-    """Stop the run's evaluations that still run or wait (``make cancel``): SLURM jobs by
+def stop(runs: list[RunFolder]) -> dict[Path, list[str]]:
+    """Stop the runs' evaluations that still run or wait (``make cancel``): SLURM jobs by
     ``scancel``, local processes by SIGTERM (SIGKILL after ``STOP_WAIT_S``), each checked by its
-    start time, so a reused PID is never signalled. Tables appear whole, so nothing partial is
-    left; what they did not finish waits for the next start. Returns what was stopped."""
-    try:
-        lines = started_path(run).read_text().splitlines()
-    except OSError:
-        return []
-    entries = []
-    for line in lines:
-        try:
-            entry = json.loads(line)
-        except ValueError:
-            continue  # torn by a kill mid-write
-        if isinstance(entry, dict) and entry not in entries:
-            entries.append(entry)
-    stopped, local = [], []
-    for entry in entries:
-        if entry.get("cluster") == "slurm" and slurm_state(str(entry.get("job_id")))[1] is not None:
-            subprocess.run(["scancel", str(entry["job_id"])], check=False)
-            stopped.append(f"evaluation job {entry['job_id']}")
-        elif entry.get("cluster") == "local" and signal_process(
-            entry.get("pid"), entry.get("start_ticks"), signal.SIGTERM
-        ):
-            local.append(entry)
-            stopped.append(f"evaluation (pid {entry['pid']})")
+    start time, so a reused PID is never signalled. Every run's are signalled first, then all
+    are waited for at once: a sweep's cancel waits ``STOP_WAIT_S`` once, not once a run. Tables
+    appear whole, so nothing partial is left; what they did not finish waits for the next
+    start. Returns what was stopped, by run folder."""
+    stopped: dict[Path, list[str]] = {}
+    local: list[dict[str, Any]] = []
+    for run in runs:
+        stopped[run.root] = []
+        for entry in _evaluations_started(run):
+            if entry.get("cluster") == "slurm" and slurm_state(str(entry.get("job_id")))[1] is not None:
+                subprocess.run(["scancel", str(entry["job_id"])], check=False)
+                stopped[run.root].append(f"evaluation job {entry['job_id']}")
+            elif entry.get("cluster") == "local" and signal_process(
+                entry.get("pid"), entry.get("start_ticks"), signal.SIGTERM
+            ):
+                local.append(entry)
+                stopped[run.root].append(f"evaluation (pid {entry['pid']})")
     deadline = time.monotonic() + STOP_WAIT_S
     while local and time.monotonic() < deadline:
         local = [e for e in local if same_process(e["pid"], e["start_ticks"])]
@@ -237,6 +230,23 @@ def stop(run: RunFolder) -> list[str]:
         local = [e for e in local if same_process(e["pid"], e["start_ticks"])]
         time.sleep(0.05)
     return stopped
+
+
+def _evaluations_started(run: RunFolder) -> list[dict[str, Any]]:
+    """The entries of the run's evaluation ledger, each once (a line torn by a kill skipped)."""
+    try:
+        lines = started_path(run).read_text().splitlines()
+    except OSError:
+        return []
+    entries: list[dict[str, Any]] = []
+    for line in lines:
+        try:
+            entry = json.loads(line)
+        except ValueError:
+            continue  # torn by a kill mid-write
+        if isinstance(entry, dict) and entry not in entries:
+            entries.append(entry)
+    return entries
 
 
 def signal_process(pid: Any, start_ticks: Any, sig: int) -> bool:

@@ -365,3 +365,32 @@ def test_the_local_controller_records_the_signal_that_killed_its_task(tmp_path):
     log = _controller(tmp_path / "b", deaf, timeout_s=2)  # past its limit, deaf to SIGINT: killed
     found = [m.group(2) for m in KILLED_LINE.finditer(log)]
     assert found == ["SIGKILL (its controller's kill: a time limit or a cancel)"], log
+
+
+@pytest.mark.unit
+def test_a_cancel_waits_for_every_runs_evaluations_at_once_and_kills_the_deaf(tmp_path, monkeypatch):
+    """A sweep's cancel signals the evaluations of all its runs, then waits STOP_WAIT_S once (it
+    waited once a run: a 12-run sweep with evaluations slow to stop took 12 times as long);
+    an evaluation deaf to SIGTERM is killed, and gone when stop returns."""
+    import time
+
+    from jobs import follow
+
+    monkeypatch.setattr(follow, "STOP_WAIT_S", 2.0)
+    deaf = "import signal, time; signal.signal(signal.SIGTERM, signal.SIG_IGN); print(flush=True)"
+    deaf += "; time.sleep(60)"
+    runs, procs = [], []
+    for name in ("a", "b", "c"):
+        run = RunFolder(tmp_path / name)
+        run.root.mkdir()
+        proc = subprocess.Popen([sys.executable, "-c", deaf], stdout=subprocess.PIPE, text=True)
+        proc.stdout.readline()  # its handler is set
+        follow.remember(run, {"cluster": "local", "pid": proc.pid})
+        runs.append(run)
+        procs.append(proc)
+    start = time.monotonic()
+    stopped = follow.stop(runs)
+    took_s = time.monotonic() - start
+    assert stopped == {run.root: [f"evaluation (pid {p.pid})"] for run, p in zip(runs, procs, strict=True)}
+    assert [p.wait(timeout=5) for p in procs] == [-signal.SIGKILL] * 3
+    assert took_s < 2 * follow.STOP_WAIT_S, took_s  # once, not once a run (3 x 2 s)
