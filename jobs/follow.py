@@ -219,17 +219,20 @@ def stop(runs: list[RunFolder]) -> dict[Path, list[str]]:
             ):
                 local.append(entry)
                 stopped[run.root].append(f"evaluation (pid {entry['pid']})")
-    deadline = time.monotonic() + STOP_WAIT_S
-    while local and time.monotonic() < deadline:
-        local = [e for e in local if same_process(e["pid"], e["start_ticks"])]
-        time.sleep(0.2)
-    for entry in local:
+    for entry in _still_running(local, STOP_WAIT_S):
         signal_process(entry["pid"], entry["start_ticks"], signal.SIGKILL)
-    deadline = time.monotonic() + KILL_WAIT_S  # returned once they are gone: nothing runs on
-    while local and time.monotonic() < deadline:
-        local = [e for e in local if same_process(e["pid"], e["start_ticks"])]
-        time.sleep(0.05)
+    _still_running(local, KILL_WAIT_S)  # returned once they are gone: nothing runs on
     return stopped
+
+
+def _still_running(entries: list[dict[str, Any]], within_s: float) -> list[dict[str, Any]]:
+    """The local evaluations of ``entries`` still running after up to ``within_s``."""
+    deadline = time.monotonic() + within_s
+    while (entries := [e for e in entries if same_process(e["pid"], e["start_ticks"])]) and (
+        time.monotonic() < deadline
+    ):
+        time.sleep(0.1)
+    return entries
 
 
 def _evaluations_started(run: RunFolder) -> list[dict[str, Any]]:

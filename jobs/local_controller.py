@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import re
 import signal
+import subprocess
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -58,7 +59,7 @@ def main(argv: list[str]) -> None:
             for task, path in live:
                 try:
                     code = task.wait(REAP_WAIT_S)
-                except Exception:  # not ended in time: nothing known to record
+                except subprocess.TimeoutExpired:  # not ended in time: nothing known to record
                     continue
                 if code < 0:
                     with open(path, "a") as err:
